@@ -1,0 +1,44 @@
+"""ehajax: differentiable JAX simulator of an electro-hydraulic actuator under block-control +
+sliding-mode + integral control tracking a Chen chaotic reference.
+
+Data path: parameters → reference → plant → controller → closed loop → metrics.
+"""
+
+
+from .controller import b4_bar, block_states, control, d3_bar, f3_bar, switch
+from .gains import (
+    PAPER_EIGS,
+    SWITCHES,
+    Gains,
+    closed_loop_matrix,
+    eigenvalues,
+    is_hurwitz,
+    paper_placed_gains,
+    paper_table_gains,
+    place,
+)
+from .loop import (
+    Result,
+    Scenario,
+    SimConfig,
+    Trajectory,
+    closed_loop_field,
+    rollout,
+    simulate,
+    simulate_batch,
+    stack_scenarios,
+)
+from .metrics import METRIC_NAMES, Metrics, aggregate
+from .params import FrictionParams, PlantParams
+from .plant import FRICTION_MODES, design_field, friction_force, flow_root, simulation_field
+from .reference import (
+    AXES,
+    PAPER_CHEN_START,
+    SPLITS,
+    ChenParams,
+    chen_field,
+    reference_derivatives,
+    sample_segments,
+)
+
+__version__ = "0.1.0"

@@ -1,0 +1,171 @@
+"""Controller gains and eigenvalue placement, eqs (18), (24) and (26).
+
+With ``z = (z0, z1, z2)`` the closed loop (15)–(17) under the quasi-control (18) is
+``ż = A_s z + B_s z3 + W_s`` with
+
+    A_s = [[0, 1, 0], [0, 0, 1], [-k0, -(a21 + k1), -(a22 + k2)]],
+
+whose characteristic polynomial is ``s³ + (a22 + k2)·s² + (a21 + k1)·s + k0``.  Placing
+eigenvalues λ1..λ3 therefore means matching that polynomial to ``Π (s − λi)``.
+
+Paper discrepancy: the table's k1 = 1.76e3 and k2 = 72.0833 do not place the stated
+eigenvalues (−27, −31, −1).  Placing them gives k0 = 837, k1 = 827.92, k2 = 46.08
+(a21 = ks/m, a22 = bd/m).  The table's "k_r = −96000000" is read as k4 = 9.6e7: k4 must be
+positive for (25), and the table has no other k4.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import pytree_dataclass, require, static_field
+from .params import PlantParams
+
+__all__ = [
+    "Gains",
+    "SWITCHES",
+    "place",
+    "closed_loop_matrix",
+    "eigenvalues",
+    "paper_placed_gains",
+    "paper_table_gains",
+    "PAPER_EIGS",
+    "is_hurwitz",
+]
+
+SWITCHES = ("sign", "tanh", "sat")
+PAPER_EIGS = (-27.0, -31.0, -1.0)
+
+
+@pytree_dataclass
+class Gains:
+    """Block-control / sliding-mode gains.
+
+    Attributes:
+        k0: integral gain [1/s³], eq (18).
+        k1: position gain [1/s²], eq (18).
+        k2: velocity gain [1/s], eq (18).
+        k3: gain of the z3 block [1/s], eq (20); > 0.
+        k4: switching amplitude [m/s⁴], eq (24); must exceed |f̄4 + d̄4|, eq (25).
+        phi: boundary-layer width of the smoothed switch [m/s³] (``tanh(s/φ)``, ``sat(s/φ)``);
+            unused by ``sign``.
+        switch: ``"sign"`` (the paper's discontinuous law), ``"tanh"`` or ``"sat"``.
+    """
+
+    k0: float = 837.0
+    k1: float = 827.9166666666666
+    k2: float = 46.083333333333336
+    k3: float = 100.0
+    k4: float = 9.6e7
+    phi: float = 1e4
+    switch: str = static_field(default="sign")
+
+    def __post_init__(self):
+        for name in ("k0", "k1", "k2"):
+            require(self, name, lambda v: np.ones_like(v, bool), "finite")
+        for name in ("k3", "k4", "phi"):
+            require(self, name, lambda v: v > 0, "> 0")
+        if self.switch not in SWITCHES:
+            raise ValueError(f"Gains.switch must be one of {SWITCHES}, got {self.switch!r}")
+
+    def replace(self, **changes) -> "Gains":
+        """A copy with some fields changed (validated)."""
+        fields = {k: getattr(self, k) for k in ("k0", "k1", "k2", "k3", "k4", "phi", "switch")}
+        return Gains(**{**fields, **changes})
+
+
+def _check_eigs(eigs) -> None:
+    """Reject non-Hurwitz or malformed concrete eigenvalues; traced input passes unchecked."""
+    if isinstance(eigs, jax.core.Tracer):
+        return  # Hurwitz by construction is the caller's job (tuning uses λ = −exp θ)
+    try:
+        ev = np.asarray(eigs)
+        ev = ev.astype(np.complex128 if np.iscomplexobj(ev) else np.float64)
+    except Exception:
+        return
+    if ev.shape[-1:] != (3,):
+        raise ValueError(f"need exactly 3 eigenvalues, got shape {ev.shape}")
+    if not np.all(np.isfinite(ev)):
+        raise ValueError(f"eigenvalues must be finite, got {ev}")
+    if not np.all(np.real(ev) < 0):
+        raise ValueError(f"eigenvalues must have negative real parts (Hurwitz), got {ev}")
+    if np.iscomplexobj(ev):
+        for row in ev.reshape(-1, 3):
+            c = np.poly(row)
+            if np.max(np.abs(np.imag(c))) > 1e-9 * max(1.0, np.max(np.abs(c))):
+                raise ValueError(f"complex eigenvalues must come in a conjugate pair, got {row}")
+
+
+def place(
+    eigs,
+    plant: PlantParams,
+    k3=100.0,
+    k4=9.6e7,
+    phi=1e4,
+    switch: str = "sign",
+) -> Gains:
+    """Gains whose A_s (eq 18) has eigenvalues ``eigs``.
+
+    Args:
+        eigs: 3 eigenvalues [1/s], real or one complex-conjugate pair plus a real one; last axis
+            of size 3.  Differentiable in JAX (real inputs).  Concrete input is checked:
+            non-Hurwitz → ``ValueError``.
+        plant: supplies a21 = ks/m and a22 = bd/m.
+        k3, k4, phi, switch: passed through to :class:`Gains`.
+
+    Returns:
+        ``Gains`` with ``k0 = −λ1λ2λ3``, ``k1 = Σ_{i<j} λiλj − a21``, ``k2 = −Σλi − a22``.
+    """
+    _check_eigs(eigs)
+    e = jnp.asarray(eigs)
+    l1, l2, l3 = e[..., 0], e[..., 1], e[..., 2]
+    e1 = l1 + l2 + l3
+    e2 = l1 * l2 + l1 * l3 + l2 * l3
+    e3 = l1 * l2 * l3
+    # Π(s − λi) = s³ − e1 s² + e2 s − e3; imaginary parts cancel for a conjugate pair.
+    k0 = jnp.real(-e3)
+    k1 = jnp.real(e2) - plant.a21
+    k2 = jnp.real(-e1) - plant.a22
+    return Gains(k0=k0, k1=k1, k2=k2, k3=k3, k4=k4, phi=phi, switch=switch)
+
+
+def closed_loop_matrix(gains: Gains, plant: PlantParams):
+    """A_s of eq (18) (corrected: the matrix printed after (26) has sign typos), shape (..., 3, 3)."""
+    k0, k1, k2 = (jnp.asarray(g) for g in (gains.k0, gains.k1, gains.k2))
+    zero, one = jnp.zeros_like(k0), jnp.ones_like(k0)
+    rows = [
+        jnp.stack([zero, one, zero], -1),
+        jnp.stack([zero, zero, one], -1),
+        jnp.stack([-k0, -(plant.a21 + k1), -(plant.a22 + k2)], -1),
+    ]
+    return jnp.stack(rows, -2)
+
+
+def eigenvalues(gains: Gains, plant: PlantParams) -> np.ndarray:
+    """Eigenvalues that ``gains`` place for A_s (the inverse of :func:`place`), sorted.
+
+    Computed numerically from the matrix (``numpy.linalg.eigvals``), concrete inputs only.
+    """
+    a = np.asarray(closed_loop_matrix(gains, plant), dtype=np.float64)
+    ev = np.linalg.eigvals(a)
+    ev = np.sort_complex(ev)
+    if np.all(np.abs(np.imag(ev)) <= 1e-9 * np.maximum(1.0, np.abs(ev))):
+        ev = np.real(ev)
+    return ev
+
+
+def is_hurwitz(gains: Gains, plant: PlantParams) -> bool:
+    """Whether all eigenvalues of A_s have negative real part."""
+    return bool(np.all(np.real(eigenvalues(gains, plant)) < 0))
+
+
+def paper_placed_gains(plant: PlantParams | None = None, **kw) -> Gains:
+    """The paper's design as intended: eigenvalues (−27, −31, −1), k3 = 100, k4 = 9.6e7."""
+    return place(np.array(PAPER_EIGS), plant or PlantParams(), **kw)
+
+
+def paper_table_gains(**kw) -> Gains:
+    """The gains exactly as printed in the paper's table (k1 = 1.76e3, k2 = 72.0833)."""
+    return Gains(k0=837.0, k1=1.76e3, k2=72.0833, k3=100.0, k4=9.6e7, **kw)

@@ -1,0 +1,305 @@
+"""Closed loop: controller → ZOH → fixed-step RK4 of the plant, in one ``lax.scan`` (§IV).
+
+The carry packs one state vector per scenario,
+``y = (x1, x2, x3, x4, x5, z0, X1, X2, X3)``: the 5-state simulation plant (27), the integral
+state z0 of (17) and the Chen state X of (28) that generates the reference, so the reference
+and its exact derivatives are available at every controller sample without stored arrays.
+The controller is sampled every ``control_every`` plant steps and its output held (ZOH);
+``control_every = 1`` is the continuous-time law at the plant step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import pytree_dataclass, require
+from .controller import control
+from .gains import Gains
+from .metrics import Accumulator, Metrics
+from .params import FrictionParams, PlantParams
+from .plant import FRICTION_MODES, simulation_field
+from .reference import ChenParams, chen_field, reference_derivatives
+
+__all__ = [
+    "SimConfig",
+    "Scenario",
+    "Trajectory",
+    "Result",
+    "closed_loop_field",
+    "rollout",
+    "simulate",
+    "simulate_batch",
+    "stack_scenarios",
+    "N_STATE",
+]
+
+N_STATE = 9  # x1..x5, z0, X1..X3
+DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings of a run (hashable: one compiled loop per distinct config).
+
+    Attributes:
+        T: simulated time [s].
+        dt: plant RK4 step [s].
+        control_every: plant steps per controller sample (ZOH).  With dt = 1e-5,
+            ``control_every = 10`` is a 10 kHz digital controller.
+        friction: ``"off"``, ``"hard"`` (Karnopp + Stribeck) or ``"smooth"``.
+        u_max: current limit [A], or ``None`` for no limit.
+        dtype: ``"float32"`` or ``"float64"`` (float64 needs ``jax_enable_x64``).
+        record_every: plant steps between recorded trajectory samples (a multiple of
+            ``control_every``), or 0 to record nothing.
+        max_position: |x1| above this [m] marks a scenario diverged.
+        max_pressure_ratio: |x3|/Ps above this marks a scenario diverged.
+    """
+
+    T: float = 1.0
+    dt: float = 1e-5
+    control_every: int = 1
+    friction: str = "off"
+    u_max: float | None = None
+    dtype: str = "float32"
+    record_every: int = 0
+    max_position: float = 1.0
+    max_pressure_ratio: float = 10.0
+
+    def __post_init__(self):
+        for name in ("T", "dt", "max_position", "max_pressure_ratio"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.control_every, int) and self.control_every >= 1):
+            raise ValueError(f"SimConfig.control_every must be an int >= 1, got {self.control_every!r}")
+        if self.friction not in FRICTION_MODES:
+            raise ValueError(f"SimConfig.friction must be one of {FRICTION_MODES}, got {self.friction!r}")
+        if self.u_max is not None and not (np.isfinite(self.u_max) and self.u_max > 0):
+            raise ValueError(f"SimConfig.u_max must be > 0 or None, got {self.u_max!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"SimConfig.dtype must be one of {tuple(DTYPES)}, got {self.dtype!r}")
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError("SimConfig.dtype='float64' needs jax.config.update('jax_enable_x64', True)")
+        n = self.T / self.dt
+        if abs(n - round(n)) > 1e-6 * max(1.0, n) or round(n) < 1:
+            raise ValueError(f"T/dt must be a whole number of steps, got T={self.T}, dt={self.dt}")
+        if self.n_steps % self.control_every:
+            raise ValueError(
+                f"the {self.n_steps} plant steps must be a multiple of control_every={self.control_every}"
+            )
+        if self.record_every and (
+            not isinstance(self.record_every, int)
+            or self.record_every % self.control_every
+            or self.n_steps % self.record_every
+        ):
+            raise ValueError(
+                f"record_every={self.record_every!r} must be a multiple of control_every and divide "
+                f"the {self.n_steps} steps"
+            )
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.T / self.dt))
+
+    @staticmethod
+    def control_every_for(rate_hz: float, dt: float) -> int:
+        """Plant steps per controller sample for a controller at ``rate_hz`` (must divide exactly)."""
+        if not (np.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"control rate must be > 0 Hz, got {rate_hz!r}")
+        n = 1.0 / (rate_hz * dt)
+        if n < 1 - 1e-9 or abs(n - round(n)) > 1e-6 * n:
+            raise ValueError(
+                f"control period 1/{rate_hz} Hz must be a whole number (>= 1) of plant steps dt={dt}"
+            )
+        return int(round(n))
+
+
+@pytree_dataclass
+class Scenario:
+    """One closed-loop case; a batch is the same class with a leading axis on every leaf.
+
+    Attributes:
+        chen0: Chen state at t = 0, shape (3,) (on the attractor, see ``sample_segments``).
+        axis: reference axis 0/1/2 = x/y/z (integer leaf, so one compiled loop serves all).
+        plant: plant parameters, including the disturbance M.
+        friction: friction parameters (used unless ``SimConfig.friction == "off"``).
+        chen: Chen parameters and amplitude scale.
+        x0: initial plant state, shape (5,), or ``None`` for (r(0), ṙ(0), 0, 0, 0).
+        z0: initial integral state [m·s].
+    """
+
+    chen0: Any
+    axis: Any = 0
+    plant: PlantParams = PlantParams()
+    friction: FrictionParams = FrictionParams()
+    chen: ChenParams = ChenParams()
+    x0: Any = None
+    z0: Any = 0.0
+
+    def __post_init__(self):
+        require(self, "chen0", lambda v: v.shape[-1:] == (3,), "of shape (..., 3)")
+        require(self, "axis", lambda v: np.isin(v, (0, 1, 2)), "0, 1 or 2 (x, y, z)")
+        if self.x0 is not None:
+            require(self, "x0", lambda v: v.shape[-1:] == (5,), "of shape (..., 5)")
+        require(self, "z0", lambda v: np.ones_like(v, bool), "finite")
+
+
+@pytree_dataclass
+class Trajectory:
+    """Recorded samples, leading axis time (after any batch axis).
+
+    Attributes: t [s]; x (…, 5) plant state; z0 [m·s]; ref (…, 4) = (r, ṙ, r̈, r⃛);
+    u [A] (the current held over the following step); s sliding variable [m/s³].
+    """
+
+    t: Any
+    x: Any
+    z0: Any
+    ref: Any
+    u: Any
+    s: Any
+
+
+@pytree_dataclass
+class Result:
+    metrics: Metrics
+    trajectory: Trajectory | None = None
+
+
+def closed_loop_field(y, u, sc: Scenario, mode: str):
+    """ẏ of the packed state ``y`` (…, 9) under held current u: plant (27), z0' = x1 − r (17), Chen (28)."""
+    x, X = y[..., :5], y[..., 6:9]
+    r = sc.chen.scale * jnp.take(X, sc.axis, axis=-1)
+    return jnp.concatenate(
+        [
+            simulation_field(x, u, sc.plant, sc.friction, mode),
+            (x[..., 0] - r)[..., None],
+            chen_field(X, sc.chen),
+        ],
+        -1,
+    )
+
+
+def _rk4(y, u, sc, mode, dt):
+    f = lambda y: closed_loop_field(y, u, sc, mode)  # noqa: E731
+    k1 = f(y)
+    k2 = f(y + (0.5 * dt) * k1)
+    k3 = f(y + (0.5 * dt) * k2)
+    k4 = f(y + dt * k3)
+    return y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def _cast(tree, dtype):
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig):
+    ref = reference_derivatives(y[6:9], sc.axis, sc.chen)
+    u, s = control(y[:5], y[5], ref, sc.plant, g)
+    if cfg.u_max is not None:
+        u = jnp.clip(u, -cfg.u_max, cfg.u_max)
+    return u, s, ref
+
+
+def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
+    """Simulate one scenario (not jitted: compose it with ``grad``/``vmap``/``jit`` freely).
+
+    Args:
+        gains: controller gains (switch law is static).
+        scenario: one scenario (no batch axis).
+        config: static settings.
+    Returns:
+        :class:`Result` with per-scenario :class:`Metrics` and, if ``config.record_every``,
+        a :class:`Trajectory` sampled every ``record_every`` steps (t = 0 included).
+    """
+    cfg = config
+    dtype = DTYPES[cfg.dtype]
+    g, sc = _cast(gains, dtype), _cast(scenario, dtype)
+    dt = jnp.asarray(cfg.dt, dtype)
+    n_ctrl = cfg.n_steps // cfg.control_every
+    per_rec = (cfg.record_every // cfg.control_every) if cfg.record_every else n_ctrl
+    n_rec = n_ctrl // per_rec
+
+    X0 = sc.chen0
+    ref0 = reference_derivatives(X0, sc.axis, sc.chen)
+    if sc.x0 is None:
+        zero = jnp.zeros((), dtype)
+        x0 = jnp.stack([ref0[0], ref0[1], zero, zero, zero])
+    else:
+        x0 = sc.x0
+    y0 = jnp.concatenate([x0, jnp.reshape(sc.z0, (1,)), X0])
+    u0, s0, _ = _controller(y0, sc, g, cfg)
+    limit = None if cfg.u_max is None else cfg.u_max * (1 - 1e-6)
+    ps_bound = cfg.max_pressure_ratio
+
+    def plant_step(carry, _):
+        y, k, u, acc = carry
+        y_new = _rk4(y, u, sc, cfg.friction, dt)
+        bad = (
+            ~jnp.all(jnp.isfinite(y_new))
+            | (jnp.abs(y_new[0]) > cfg.max_position)
+            | (jnp.abs(y_new[2]) > ps_bound * sc.plant.Ps)
+        )
+        diverged = acc.diverged | bad
+        y_new = jnp.where(diverged, y, y_new)  # freeze: metrics stay finite after divergence
+        k = k + 1
+        e = y_new[0] - sc.chen.scale * jnp.take(y_new[6:9], sc.axis)
+        at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
+        acc = acc.step(k * dt, e, u, jnp.abs(y_new[2]) / sc.plant.Ps, at_limit, diverged)
+        return (y_new, k, u, acc), None
+
+    def control_step(carry, _):
+        y, k, u_prev, acc = carry
+        u, _, _ = _controller(y, sc, g, cfg)
+        acc = dataclasses.replace(acc, tv_u=acc.tv_u + jnp.abs(u - u_prev))
+        if cfg.control_every == 1:
+            (y, k, u, acc), _ = plant_step((y, k, u, acc), None)
+        else:
+            (y, k, u, acc), _ = jax.lax.scan(plant_step, (y, k, u, acc), None, cfg.control_every)
+        return (y, k, u, acc), None
+
+    def record_step(carry, _):
+        carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
+        return carry, (carry[0], carry[1])
+
+    carry0 = (y0, jnp.zeros((), jnp.int32), u0, Accumulator.zeros(dtype))
+    (yN, kN, uN, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
+    metrics = acc.finish(cfg.n_steps, cfg.dt)
+    traj = None
+    if cfg.record_every:
+        ys, ks = rec
+        ys = jnp.concatenate([y0[None], ys])
+        t = jnp.concatenate([jnp.zeros((1,), dtype), ks.astype(dtype) * dt])
+        refs = jax.vmap(lambda y: reference_derivatives(y[6:9], sc.axis, sc.chen))(ys)
+        us, ss = jax.vmap(lambda y: _controller(y, sc, g, cfg)[:2])(ys)
+        traj = Trajectory(t=t, x=ys[:, :5], z0=ys[:, 5], ref=refs, u=us, s=ss)
+    return Result(metrics=metrics, trajectory=traj)
+
+
+simulate = jax.jit(rollout, static_argnames="config")
+simulate.__doc__ = """Jitted :func:`rollout` for one scenario."""
+
+
+def _batched(gains, scenarios, config, gains_batched):
+    g_axis = 0 if gains_batched else None
+    return jax.vmap(rollout, in_axes=(g_axis, 0, None))(gains, scenarios, config)
+
+
+simulate_batch = jax.jit(_batched, static_argnames=("config", "gains_batched"))
+simulate_batch.__doc__ = """Jitted ``vmap`` of :func:`rollout` over the leading axis of ``scenarios``
+(and of ``gains`` when ``gains_batched=True``).  Shapes, not values, decide recompilation, so
+any batch of the same size reuses the compiled loop."""
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """Stack a sequence of single scenarios into one batched :class:`Scenario`."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *scenarios)

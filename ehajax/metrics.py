@@ -1,0 +1,124 @@
+"""Per-scenario metrics, accumulated inside the scan so memory does not grow with steps.
+
+Every metric is a sum or max over plant steps k = 1..N (the state after each step), so a
+run needs O(1) memory per scenario unless a trajectory is requested.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import pytree_dataclass
+
+__all__ = ["Metrics", "Accumulator", "aggregate", "METRIC_NAMES"]
+
+METRIC_NAMES = (
+    "rms_error",
+    "max_error",
+    "mse",
+    "itae",
+    "u_rms",
+    "u_tv",
+    "max_x3_over_Ps",
+    "frac_u_limit",
+    "diverged",
+)
+
+
+@pytree_dataclass
+class Accumulator:
+    """Running sums carried through the scan (one scalar each per scenario)."""
+
+    sum_e2: float
+    max_e: float
+    sum_te: float
+    sum_u2: float
+    tv_u: float
+    max_x3: float
+    n_limit: float
+    diverged: bool
+
+    @staticmethod
+    def zeros(dtype) -> "Accumulator":
+        z = jnp.zeros((), dtype)
+        return Accumulator(z, z, z, z, z, z, z, jnp.zeros((), bool))
+
+    def step(self, t, e, u, x3_ratio, at_limit, diverged) -> "Accumulator":
+        """Add one plant step: time t [s], error e [m], current u [A], |x3|/Ps, flags."""
+        ae = jnp.abs(e)
+        return Accumulator(
+            sum_e2=self.sum_e2 + e * e,
+            max_e=jnp.maximum(self.max_e, ae),
+            sum_te=self.sum_te + t * ae,
+            sum_u2=self.sum_u2 + u * u,
+            tv_u=self.tv_u,
+            max_x3=jnp.maximum(self.max_x3, x3_ratio),
+            n_limit=self.n_limit + at_limit.astype(e.dtype),
+            diverged=diverged,
+        )
+
+    def finish(self, n_steps: int, dt: float) -> "Metrics":
+        mse = self.sum_e2 / n_steps
+        return Metrics(
+            rms_error=jnp.sqrt(mse),
+            max_error=self.max_e,
+            mse=mse,
+            itae=self.sum_te * dt,
+            u_rms=jnp.sqrt(self.sum_u2 / n_steps),
+            u_tv=self.tv_u,
+            max_x3_over_Ps=self.max_x3,
+            frac_u_limit=self.n_limit / n_steps,
+            diverged=self.diverged,
+        )
+
+
+@pytree_dataclass
+class Metrics:
+    """Metrics of one scenario (fields are arrays of shape (B,) for a batch).
+
+    Attributes:
+        rms_error: √(mean e²), e = x1 − r [m].
+        max_error: max |e| [m].
+        mse: mean e² [m²] — the differentiable cost.
+        itae: ∫ t·|e| dt [m·s²].
+        u_rms: √(mean u²) [A].
+        u_tv: total variation Σ|u_k − u_{k−1}| over controller samples [A] (chattering).
+        max_x3_over_Ps: max |x3| / Ps [-].
+        frac_u_limit: fraction of plant steps with |u| at the current limit [-].
+        diverged: state became non-finite or left the bounds; the state is frozen from then on,
+            so every metric stays finite.
+    """
+
+    rms_error: float
+    max_error: float
+    mse: float
+    itae: float
+    u_rms: float
+    u_tv: float
+    max_x3_over_Ps: float
+    frac_u_limit: float
+    diverged: bool
+
+    def as_dict(self) -> dict:
+        """Plain Python values (lists for batches)."""
+        return {k: np.asarray(getattr(self, k)).tolist() for k in METRIC_NAMES}
+
+
+def aggregate(m: Metrics) -> dict:
+    """Batch summary over scenarios that did not diverge; counts the diverged ones.
+
+    Never NaN because of a diverged scenario: those are excluded from the statistics (if all
+    diverged, the statistics are ``None``).
+    """
+    div = np.asarray(m.diverged, bool).reshape(-1)
+    out = {"n": int(div.size), "n_diverged": int(div.sum())}
+    ok = ~div
+    for k in ("rms_error", "max_error", "u_tv", "u_rms", "max_x3_over_Ps", "frac_u_limit"):
+        v = np.asarray(getattr(m, k), np.float64).reshape(-1)[ok]
+        out[k] = (
+            {"mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
+             "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+            if v.size else None
+        )
+    return out

@@ -1,0 +1,95 @@
+"""Actuator vector fields: the 5-state simulation plant (27) and the 4-state design model (9).
+
+States (SI): x1 piston position [m], x2 velocity [m/s], x3 load pressure [Pa],
+x4 spool position [m], x5 spool velocity [m/s] (simulation plant only).  Input u: servovalve
+current [A].  Both fields are plain functions of arrays with the states on the last axis.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .params import FrictionParams, PlantParams
+
+__all__ = [
+    "FRICTION_MODES",
+    "friction_force",
+    "flow_root",
+    "simulation_field",
+    "design_field",
+]
+
+FRICTION_MODES = ("off", "hard", "smooth")
+#: Floor of the radicand Ps − sgn(x4)·x3 as a fraction of Ps: keeps √ and its gradient finite
+#: when the load pressure reaches the supply pressure (the "software fix" of §II-B).
+RADICAND_FLOOR = 1e-6
+
+
+def _stribeck(v, fr: FrictionParams):
+    return fr.Fc + (fr.Fs - fr.Fc) * jnp.exp(-((v / fr.vs) ** 2))
+
+
+def friction_force(v, f_applied, fr: FrictionParams, mode: str):
+    """Friction force F_r [N] opposing motion (§II-A.1, Fig. 2).
+
+    Args:
+        v: piston velocity x2 [m/s].
+        f_applied: every other force on the piston, ``−ks·x1 − bd·x2 + Λa·x3 − M`` [N]; the
+            Karnopp stick phase balances it up to ±Fs.
+        fr: friction parameters.
+        mode: ``"off"`` (0), ``"hard"`` (Karnopp band ``|v| < dv`` + Stribeck, discontinuous)
+            or ``"smooth"`` (``tanh(v/v_smooth)``·Stribeck, differentiable, no stick band).
+    """
+    if mode == "off":
+        return jnp.zeros_like(v)
+    if mode == "hard":
+        slip = jnp.sign(v) * _stribeck(v, fr)
+        stick = jnp.clip(f_applied, -fr.Fs, fr.Fs)
+        return jnp.where(jnp.abs(v) < fr.dv, stick, slip)
+    if mode == "smooth":
+        return jnp.tanh(v / fr.v_smooth) * _stribeck(v, fr)
+    raise ValueError(f"friction mode must be one of {FRICTION_MODES}, got {mode!r}")
+
+
+def flow_root(x3, x4, p: PlantParams):
+    """``√(Ps − sgn(x4)·x3)`` [√Pa] of eq (6), with the radicand floored at 1e-6·Ps."""
+    rad = p.Ps - jnp.sign(x4) * x3
+    return jnp.sqrt(jnp.maximum(rad, RADICAND_FLOOR * p.Ps))
+
+
+def _mechanics(x, p: PlantParams, fr: FrictionParams, mode: str):
+    """(ẋ1, ẋ2, ẋ3) shared by both models, eqs (2), (3), (6)."""
+    x1, x2, x3, x4 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - p.M
+    dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / p.m
+    dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * flow_root(x3, x4, p) * x4
+    return x2, dx2, dx3
+
+
+def simulation_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):
+    """Simulation plant, eq (27): second-order servovalve ``a_n/(s² + b_n s + c_n)``, eq (7).
+
+    Args:
+        x: state, shape (..., 5).
+        u: current [A], shape (...).
+    Returns:
+        ẋ, shape (..., 5).
+    """
+    dx1, dx2, dx3 = _mechanics(x, p, fr, mode)
+    x4, x5 = x[..., 3], x[..., 4]
+    dx5 = -p.cn * x4 - p.bn * x5 + p.an * u
+    return jnp.stack([dx1, dx2, dx3, x5, dx5], -1)
+
+
+def design_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):
+    """Design model, eq (9): first-order servovalve ``ẋ4 = −x4/τ + (Ka/τ)·u``, eq (8).
+
+    Args:
+        x: state, shape (..., 4).
+        u: current [A], shape (...).
+    Returns:
+        ẋ, shape (..., 4).
+    """
+    dx1, dx2, dx3 = _mechanics(x, p, fr, mode)
+    dx4 = (-x[..., 3] + p.Ka * u) / p.tau
+    return jnp.stack([dx1, dx2, dx3, dx4], -1)

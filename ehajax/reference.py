@@ -1,0 +1,113 @@
+"""Chen chaotic reference, eq (28), with exact time derivatives.
+
+The reference is ``r(t) = scale · X_axis(t)`` where ``X`` solves the Chen system
+``Ẋ = F(X)``.  Its time derivatives are Lie derivatives of the coordinate along ``F``:
+``ṙ = scale·F(X)``, ``r̈ = scale·DF(X)·F(X)``, ``r⃛ = scale·D(DF·F)(X)·F(X)``, computed exactly
+by nested ``jax.jvp`` from the current Chen state — never by differencing samples.  The
+closed loop integrates ``X`` with the plant, so the reference costs three extra states.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import pytree_dataclass, require
+
+__all__ = [
+    "ChenParams",
+    "AXES",
+    "PAPER_CHEN_START",
+    "chen_field",
+    "reference_derivatives",
+    "sample_segments",
+    "SPLITS",
+]
+
+AXES = {"x": 0, "y": 1, "z": 2}
+SPLITS = {"train": 0, "heldout": 1}
+#: Chen state the acceptance scenario starts from (on the attractor).
+PAPER_CHEN_START = (7.36964256, 10.64211111, 25.02141364)
+
+
+@pytree_dataclass
+class ChenParams:
+    """Chen system ``ẋ = a(y−x), ẏ = (c−a)x − xz + cy, ż = xy − bz`` (eq 28), times ``scale`` [m]."""
+
+    a: float = 35.0
+    b: float = 3.0
+    c: float = 28.0
+    scale: float = 0.002
+
+    def __post_init__(self):
+        for name in ("a", "b", "c", "scale"):
+            require(self, name, lambda v: v > 0, "> 0")
+
+
+def chen_field(X, p: ChenParams = ChenParams()):
+    """Chen vector field, eq (28).  ``X``: shape (..., 3) → same shape [1/s]."""
+    x, y, z = X[..., 0], X[..., 1], X[..., 2]
+    return jnp.stack([p.a * (y - x), (p.c - p.a) * x - x * z + p.c * y, x * y - p.b * z], -1)
+
+
+def _lie_derivatives(X, p: ChenParams):
+    """(X, F, DF·F, D(DF·F)·F) for one state X of shape (3,) → shape (4, 3)."""
+    f = lambda s: chen_field(s, p)  # noqa: E731
+    d2 = lambda s: jax.jvp(f, (s,), (f(s),))[1]  # noqa: E731
+    d3 = jax.jvp(d2, (X,), (f(X),))[1]
+    return jnp.stack([X, f(X), d2(X), d3])
+
+
+def reference_derivatives(X, axis, p: ChenParams = ChenParams()):
+    """Exact ``(r, ṙ, r̈, r⃛)`` [m, m/s, m/s², m/s³] of the reference at Chen state ``X``.
+
+    Args:
+        X: Chen state, shape (3,) (``vmap`` for batches).
+        axis: 0, 1 or 2 (x, y, z); may be a traced integer, so one compiled loop serves all
+            three axes.
+        p: Chen parameters.
+
+    Returns:
+        Array of shape (4,).
+    """
+    d = _lie_derivatives(X, p)
+    return p.scale * jnp.take(d, axis, axis=1)
+
+
+def _chen_numpy(X, p: ChenParams):
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    return np.stack([p.a * (y - x), (p.c - p.a) * x - x * z + p.c * y, x * y - p.b * z], -1)
+
+
+def sample_segments(
+    n: int,
+    seed: int = 0,
+    split: str = "train",
+    transient: float = 20.0,
+    dt: float = 1e-3,
+    p: ChenParams = ChenParams(),
+) -> np.ndarray:
+    """Reproducible Chen start states on the attractor, shape (n, 3), float64.
+
+    Each start is the end of an independent trajectory from a random point near the origin,
+    integrated for ``transient`` seconds (RK4, step ``dt``) so it lies on the attractor.
+    Streams for ``split="train"`` and ``"heldout"`` come from different seed sequences
+    (``SeedSequence([seed, split_id])``), so a held-out set never repeats a training start.
+    NumPy float64 keeps the starts identical whatever JAX precision is in use.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {tuple(SPLITS)}, got {split!r}")
+    if int(n) < 1:
+        raise ValueError(f"need n >= 1 segments, got {n}")
+    if not (transient > 0 and dt > 0):
+        raise ValueError("transient and dt must be > 0")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), SPLITS[split]]))
+    X = rng.uniform(-10.0, 10.0, size=(int(n), 3)) + np.array([0.0, 0.0, 20.0])
+    for _ in range(int(round(transient / dt))):
+        k1 = _chen_numpy(X, p)
+        k2 = _chen_numpy(X + 0.5 * dt * k1, p)
+        k3 = _chen_numpy(X + 0.5 * dt * k2, p)
+        k4 = _chen_numpy(X + dt * k3, p)
+        X = X + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return X

@@ -119,15 +119,20 @@ def place(
         ``Gains`` with ``k0 = −λ1λ2λ3``, ``k1 = Σ_{i<j} λiλj − a21``, ``k2 = −Σλi − a22``.
     """
     _check_eigs(eigs)
-    e = jnp.asarray(eigs)
+    traced = any(isinstance(v, jax.core.Tracer) for v in (eigs, plant.ks, plant.bd, plant.m))
+    # Concrete input: float64 numpy, so exported gains keep full precision without x64.
+    e = jnp.asarray(eigs) if traced else np.asarray(eigs)
     l1, l2, l3 = e[..., 0], e[..., 1], e[..., 2]
     e1 = l1 + l2 + l3
     e2 = l1 * l2 + l1 * l3 + l2 * l3
     e3 = l1 * l2 * l3
     # Π(s − λi) = s³ − e1 s² + e2 s − e3; imaginary parts cancel for a conjugate pair.
-    k0 = jnp.real(-e3)
-    k1 = jnp.real(e2) - plant.a21
-    k2 = jnp.real(-e1) - plant.a22
+    xp = jnp if traced else np
+    k0 = xp.real(-e3)
+    k1 = xp.real(e2) - plant.a21
+    k2 = xp.real(-e1) - plant.a22
+    if not traced:
+        k0, k1, k2 = float(k0), float(k1), float(k2)
     return Gains(k0=k0, k1=k1, k2=k2, k3=k3, k4=k4, phi=phi, switch=switch)
 
 

@@ -289,7 +289,7 @@ simulate = jax.jit(rollout, static_argnames="config")
 simulate.__doc__ = """Jitted :func:`rollout` for one scenario."""
 
 
-def _batched(gains, scenarios, config, gains_batched):
+def _batched(gains, scenarios, config, gains_batched=False):
     g_axis = 0 if gains_batched else None
     return jax.vmap(rollout, in_axes=(g_axis, 0, None))(gains, scenarios, config)
 

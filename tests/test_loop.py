@@ -1,0 +1,222 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from ehajax import (
+    PAPER_CHEN_START,
+    PlantParams,
+    Scenario,
+    SimConfig,
+    aggregate,
+    block_states,
+    closed_loop_matrix,
+    paper_placed_gains,
+    place,
+    rollout,
+    simulate,
+    simulate_batch,
+    stack_scenarios,
+)
+
+# Chen's equilibrium (√(b(2c−a)), √(b(2c−a)), 2c−a) is a fixed point of eq (28): a constant
+# set-point, where disturbance rejection and error decay can be read off cleanly.
+_Q = np.sqrt(3.0 * (2 * 28 - 35))
+SETPOINT = jnp.array([_Q, _Q, 21.0])
+PAPER = Scenario(chen0=jnp.array(PAPER_CHEN_START), axis=0, plant=PlantParams(M=300.0))
+
+
+def _error(tr):
+    return np.asarray(tr.x[:, 0] - tr.ref[:, 0])
+
+
+def test_paper_scenario_rms_near_13_6_mm():
+    m = simulate(paper_placed_gains(), PAPER, SimConfig(T=1.0, dt=1e-5, dtype="float64")).metrics
+    assert not m.diverged
+    assert float(m.rms_error) == pytest.approx(13.6e-3, rel=0.02)
+
+
+def test_integral_action_rejects_constant_M():
+    p = PlantParams(M=300.0)
+    g = place(np.array([-10.0, -12.0, -14.0]), p, switch="tanh", phi=1e3)
+    cfg = SimConfig(T=3.0, dt=1e-5, dtype="float64", record_every=100)
+    tr = simulate(g, Scenario(chen0=SETPOINT, plant=p), cfg).trajectory
+    e = np.abs(_error(tr)[1:])
+    n = e.size
+    assert np.mean(e[-n // 5:]) < 0.01 * np.mean(e[: n // 5])
+    # Steady state of (26) with the disturbance: z3 = −k2·w/k3, z0 = −w·(1 + k2/k3)/k0, w = M/m.
+    w = 300.0 / 24.0
+    assert float(tr.z0[-1]) == pytest.approx(-w * (1 + g.k2 / g.k3) / g.k0, rel=0.01)
+    # Without integral action (k0 ≈ 0) the same disturbance leaves a standing error.
+    g0 = place(np.array([-1e-3, -12.0, -14.0]), p, switch="tanh", phi=1e3)
+    e0 = np.abs(_error(simulate(g0, Scenario(chen0=SETPOINT, plant=p), cfg).trajectory)[1:])
+    assert np.mean(e0[-n // 5:]) > 0.5 * np.mean(e0[: n // 5])
+
+
+@pytest.mark.parametrize("eigs", [(-5.0, -6.0, -7.0), (-27.0, -31.0, -1.0), (-3 + 4j, -3 - 4j, -8.0)])
+def test_placed_eigenvalues_govern_error_decay(eigs):
+    """(z0, z1, z2, z3) obey the linear sliding dynamics (26), ż = A z + B z4, on the plant (27).
+
+    The error from a 5 mm offset then decays with the placed eigenvalues; z4 (the sliding
+    variable, non-zero only inside the boundary layer) is the only input.
+    """
+    p = PlantParams(M=0.0)
+    g = place(np.array(eigs), p, switch="tanh", phi=1e3)
+    x0 = jnp.array([0.002 * _Q + 0.005, 0.0, 1610.0 * 0.002 * _Q / 3.26e-4, 0.0, 0.0])
+    cfg = SimConfig(T=2.0, dt=1e-5, dtype="float64", record_every=10)
+    tr = simulate(g, Scenario(chen0=SETPOINT, plant=p, x0=x0), cfg).trajectory
+    z = np.asarray(jax.vmap(lambda x, z0, r: block_states(x, z0, r, p, g))(tr.x, tr.z0, tr.ref))
+    t = np.asarray(tr.t)
+    a = np.zeros((4, 4))
+    a[:3, :3] = np.asarray(closed_loop_matrix(g, p))
+    a[2, 3], a[3, 3] = 1.0, -g.k3
+    sol = solve_ivp(lambda tt, v: a @ v + np.array([0, 0, 0, np.interp(tt, t, z[:, 4])]),
+                    (0.0, 2.0), z[0, :4], t_eval=t, rtol=1e-10, atol=1e-12, max_step=1e-4)
+    assert np.max(np.abs(sol.y[1] - z[:, 1])) < 0.01 * 0.005
+    assert abs(z[-1, 1]) < 0.1 * 0.005  # decayed (the boundary layer leaves a small residue)
+
+
+def test_vmap_batch_equals_loop_of_single_runs():
+    cfg = SimConfig(T=0.1, dt=1e-5, dtype="float64", friction="hard", u_max=0.01)
+    g = paper_placed_gains()
+    rng = np.random.default_rng(0)
+    singles = [
+        Scenario(chen0=jnp.array(PAPER_CHEN_START) + rng.normal(0, 1, 3), axis=i % 3, plant=PlantParams(M=float(m)))
+        for i, m in enumerate([0.0, 150.0, 300.0, 600.0])
+    ]
+    batch = simulate_batch(g, stack_scenarios(singles), cfg).metrics
+    for i, sc in enumerate(singles):
+        one = simulate(g, sc, cfg).metrics
+        for k, v in one.as_dict().items():
+            np.testing.assert_allclose(np.asarray(getattr(batch, k))[i], v, rtol=1e-9, atol=1e-15, err_msg=k)
+
+
+def test_batch_over_gains_and_no_retrace_per_scenario():
+    cfg = SimConfig(T=0.02, dt=1e-5, dtype="float64")
+    g = paper_placed_gains()
+    gb = jax.tree_util.tree_map(lambda v: jnp.stack([v, 2 * v]), g)
+    scs = stack_scenarios([PAPER, PAPER])
+    out = simulate_batch(gb, scs, cfg, gains_batched=True).metrics
+    np.testing.assert_allclose(out.mse[1], simulate(jax.tree_util.tree_map(lambda v: 2 * v, g), PAPER, cfg).metrics.mse, rtol=1e-9)
+    n0 = simulate_batch._cache_size()
+    simulate_batch(g, stack_scenarios([PAPER, PAPER]), cfg)
+    simulate_batch(g, stack_scenarios([PAPER, Scenario(chen0=jnp.array([1.0, 2.0, 20.0]), axis=2)]), cfg)
+    assert simulate_batch._cache_size() == n0 + 1
+
+
+def test_float32_matches_float64():
+    g = paper_placed_gains()
+    r32 = simulate(g, PAPER, SimConfig(T=1.0, dt=1e-5, dtype="float32")).metrics
+    r64 = simulate(g, PAPER, SimConfig(T=1.0, dt=1e-5, dtype="float64")).metrics
+    assert r32.rms_error.dtype == jnp.float32
+    assert float(r32.rms_error) == pytest.approx(float(r64.rms_error), rel=0.01)
+
+
+def test_step_halving_changes_rms_by_under_2_percent():
+    g = paper_placed_gains()
+    a = simulate(g, PAPER, SimConfig(T=1.0, dt=1e-5, dtype="float64")).metrics.rms_error
+    b = simulate(g, PAPER, SimConfig(T=1.0, dt=5e-6, dtype="float64")).metrics.rms_error
+    assert abs(float(a) / float(b) - 1) < 0.02
+
+
+def test_zoh_digital_controller():
+    g = paper_placed_gains()
+    cfg = SimConfig(T=0.2, dt=1e-5, control_every=10, dtype="float64", record_every=10)
+    assert SimConfig.control_every_for(10e3, 1e-5) == 10
+    r = simulate(g, PAPER, cfg)
+    # Recorded currents are the held controller outputs: with the sign law, every one is ±k4/b̄4.
+    assert not r.metrics.diverged
+    cont = simulate(g, PAPER, SimConfig(T=0.2, dt=1e-5, dtype="float64")).metrics
+    assert float(r.metrics.rms_error) != float(cont.rms_error)
+    assert float(r.metrics.u_tv) < float(cont.u_tv)  # 10× fewer switching opportunities
+
+
+def test_metrics_match_recorded_trajectory():
+    g = paper_placed_gains()
+    cfg = SimConfig(T=0.05, dt=1e-5, dtype="float64", record_every=1, u_max=0.005)
+    r = simulate(g, PAPER, cfg)
+    e = _error(r.trajectory)[1:]
+    u_applied = np.asarray(r.trajectory.u[:-1])
+    m = r.metrics
+    assert float(m.rms_error) == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-10)
+    assert float(m.max_error) == pytest.approx(np.max(np.abs(e)), rel=1e-12)
+    t = np.asarray(r.trajectory.t[1:])
+    assert float(m.itae) == pytest.approx(np.sum(t * np.abs(e)) * 1e-5, rel=1e-10)
+    assert float(m.u_tv) == pytest.approx(np.sum(np.abs(np.diff(u_applied))), rel=1e-10)
+    assert float(m.u_rms) == pytest.approx(np.sqrt(np.mean(u_applied**2)), rel=1e-10)
+    assert float(m.frac_u_limit) == pytest.approx(np.mean(np.abs(u_applied) >= 0.005 * (1 - 1e-6)))
+    assert np.max(np.abs(u_applied)) <= 0.005 + 1e-15
+    assert float(m.max_x3_over_Ps) == pytest.approx(np.max(np.abs(np.asarray(r.trajectory.x[1:, 2]))) / 1.03e7)
+
+
+def test_divergence_is_flagged_and_never_nan():
+    g = paper_placed_gains()
+    blow = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(alpha=1e38))  # overflows in float32
+    cfg = SimConfig(T=0.01, dt=1e-5, dtype="float32")
+    m = simulate(g, blow, cfg).metrics
+    assert bool(m.diverged)
+    assert all(np.all(np.isfinite(np.asarray(v, float))) for v in m.as_dict().values())
+    out = simulate_batch(g, stack_scenarios([PAPER, blow]), cfg).metrics
+    agg = aggregate(out)
+    assert agg["n_diverged"] == 1 and np.isfinite(agg["rms_error"]["mean"])
+    bound = simulate(g, PAPER, SimConfig(T=0.01, dt=1e-5, max_position=1e-3)).metrics
+    assert bool(bound.diverged)
+
+
+def _fd_check(f, x, h_rel=1e-5):
+    ad = np.asarray(jax.grad(f)(x))
+    fd = np.zeros_like(ad)
+    for i in range(x.size):
+        h = h_rel * max(abs(float(x[i])), 1e-3)
+        e = np.zeros_like(ad)
+        e[i] = h
+        fd[i] = (f(x + e) - f(x - e)) / (2 * h)
+    return ad, fd
+
+
+def test_gradient_matches_central_differences():
+    """d mse / d (k0..k4, φ) through the smoothed loop (tanh, smooth friction), float64."""
+    sc = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(M=300.0))
+    cfg = SimConfig(T=0.05, dt=1e-5, dtype="float64", friction="smooth")
+    base = paper_placed_gains().replace(switch="tanh", phi=1e3)
+
+    @jax.jit
+    def f(theta):
+        g = base.replace(**dict(zip(("k0", "k1", "k2", "k3", "k4", "phi"), theta)))
+        return rollout(g, sc, cfg).metrics.mse
+
+    x = jnp.array([base.k0, base.k1, base.k2, base.k3, base.k4, base.phi])
+    ad, fd = _fd_check(f, x)
+    np.testing.assert_allclose(ad, fd, rtol=1e-3)
+    fwd = np.asarray(jax.jit(jax.jacfwd(f))(x))
+    np.testing.assert_allclose(fwd, ad, rtol=1e-8)
+
+
+def test_gradient_through_eigenvalues():
+    sc = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(M=300.0))
+    cfg = SimConfig(T=0.05, dt=1e-5, dtype="float64")
+
+    @jax.jit
+    def f(eigs):
+        return rollout(place(eigs, sc.plant, switch="tanh", phi=1e3), sc, cfg).metrics.mse
+
+    ad, fd = _fd_check(f, jnp.array([-27.0, -31.0, -1.0]))
+    np.testing.assert_allclose(ad, fd, rtol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{"T": 0.0}, {"dt": -1.0}, {"T": 1.0, "dt": 3e-5}, {"control_every": 0}, {"friction": "wet"},
+     {"u_max": -1.0}, {"dtype": "float16"}, {"T": 0.001, "dt": 1e-5, "control_every": 3},
+     {"record_every": 7}],
+)
+def test_bad_sim_config(kw):
+    with pytest.raises(ValueError):
+        SimConfig(**kw)
+
+
+@pytest.mark.parametrize("kw", [{"axis": 3}, {"chen0": jnp.zeros(2)}, {"x0": jnp.zeros(4)}, {"z0": float("nan")}])
+def test_bad_scenario(kw):
+    with pytest.raises(ValueError):
+        Scenario(**{"chen0": jnp.zeros(3), **kw})

@@ -1,0 +1,83 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ehajax import FrictionParams, PlantParams, design_field, flow_root, friction_force, simulation_field
+
+P, FR = PlantParams(), FrictionParams()
+
+
+def _numpy_plant(x, u, p):
+    x1, x2, x3, x4, x5 = x
+    rad = p.Ps - np.sign(x4) * x3
+    return np.array([
+        x2,
+        (-p.ks * x1 - p.bd * x2 + p.area * x3 - p.M) / p.m,
+        -p.alpha * x2 - p.beta * x3 + p.gamma * np.sqrt(rad) * x4,
+        x5,
+        -p.cn * x4 - p.bn * x5 + p.an * u,
+    ])
+
+
+def test_simulation_field_eq27_without_friction():
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        x = np.array([rng.normal(0, 0.02), rng.normal(0, 0.5), rng.uniform(-0.9, 0.9) * P.Ps,
+                      rng.normal(0, 0.01), rng.normal(0, 1.0)])
+        u = rng.normal(0, 0.01)
+        np.testing.assert_allclose(simulation_field(jnp.array(x), u, P, FR, "off"), _numpy_plant(x, u, P), rtol=1e-12)
+
+
+def test_design_field_eq9_servo():
+    x = jnp.array([0.01, 0.1, 1e6, 0.002])
+    d = design_field(x, 0.004, P, FR, "off")
+    np.testing.assert_allclose(d[:3], _numpy_plant(np.r_[x, 0.0], 0.0, P)[:3], rtol=1e-12)
+    assert d[3] == pytest.approx((-0.002 + P.Ka * 0.004) / P.tau)
+
+
+def test_servo_dc_gain():
+    # Steady state of x4'' = -cn x4 - bn x5 + an u is x4 = (an/cn) u ≈ Ka u.
+    x = jnp.array([0.0, 0.0, 0.0, P.an / P.cn * 0.005, 0.0])
+    assert abs(simulation_field(x, 0.005, P, FR, "off")[4]) < 1e-9
+
+
+def test_hard_friction_stick_balances_up_to_Fs():
+    v = 0.5 * FR.dv
+    assert friction_force(v, 120.0, FR, "hard") == pytest.approx(120.0)  # sticks: net force 0
+    assert friction_force(v, -400.0, FR, "hard") == pytest.approx(-FR.Fs)  # breaks away
+    # In the stick band with |F_applied| < Fs the piston does not accelerate.
+    p = PlantParams(M=0.0)
+    x3 = 100.0 / p.area  # Λa·x3 = 100 N < Fs
+    acc = simulation_field(jnp.array([0.0, v, x3, 0.0, 0.0]), 0.0, p, FR, "hard")[1]
+    assert abs(acc) < 1e-9
+
+
+def test_hard_friction_slip_is_stribeck():
+    for v in (2 * FR.dv, FR.vs, 10 * FR.vs, -FR.vs):
+        expect = np.sign(v) * (FR.Fc + (FR.Fs - FR.Fc) * np.exp(-(v / FR.vs) ** 2))
+        assert friction_force(v, 0.0, FR, "hard") == pytest.approx(expect)
+    assert friction_force(1.0, 0.0, FR, "hard") == pytest.approx(FR.Fc)  # constant at high speed
+
+
+def test_smooth_friction_matches_hard_outside_band_and_is_differentiable():
+    for v in (0.02, -0.05, 0.3):
+        assert float(friction_force(v, 0.0, FR, "smooth")) == pytest.approx(float(friction_force(v, 0.0, FR, "hard")), rel=1e-6)
+    g = jax.grad(lambda v: friction_force(v, 0.0, FR, "smooth"))(0.0)
+    assert np.isfinite(g) and g > 0
+    assert friction_force(0.3, 0.0, FR, "off") == 0.0
+    with pytest.raises(ValueError):
+        friction_force(0.1, 0.0, FR, "viscous")
+
+
+def test_radicand_clamp_keeps_value_and_gradient_finite():
+    # Load pressure above supply with the spool opening into it: Ps - x3 < 0.
+    x3, x4 = 1.2 * P.Ps, 0.01
+    val = flow_root(x3, x4, P)
+    g = jax.grad(lambda a: flow_root(a, x4, P))(x3)
+    assert np.isfinite(val) and val > 0 and np.isfinite(g)
+    gf = jax.grad(lambda x: simulation_field(x, 0.0, P, FR, "off")[2])(jnp.array([0.0, 0.0, x3, x4, 0.0]))
+    assert np.all(np.isfinite(gf))
+    # sgn(x4) selects the branch: √(Ps − x3) for x4 > 0, √(Ps + x3) for x4 < 0.
+    assert flow_root(2e6, 0.01, P) == pytest.approx(np.sqrt(P.Ps - 2e6))
+    assert flow_root(2e6, -0.01, P) == pytest.approx(np.sqrt(P.Ps + 2e6))

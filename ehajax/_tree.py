@@ -1,10 +1,12 @@
-"""Frozen dataclasses registered as JAX pytrees, with validation that tolerates tracers.
+"""Frozen dataclasses registered as JAX pytrees, validated when a user constructs them.
 
-JAX rebuilds a registered dataclass through its constructor (``cls(**fields)``) on every
-unflatten, so ``__post_init__`` sees tracers, batched arrays and placeholder objects as well
-as user input.  :func:`concrete` returns a float numpy array for values that can be checked
-and ``None`` for everything else, so validation runs on user input and is skipped inside
-transformations.
+``jax.tree_util.register_dataclass`` rebuilds a node through its constructor, so validation
+in ``__post_init__`` would also run on cotangents (``jax.grad`` of a loss w.r.t. ``Gains``
+returns a ``Gains`` of gradients, which may well be negative) and on placeholders.  We
+register the same flatten (data fields as children, static fields as aux data) but rebuild
+without calling ``__init__``: validation runs exactly when user code constructs an object.
+:func:`concrete` lets validation skip values that are traced (a user building ``Gains``
+inside ``jit``).
 """
 
 from __future__ import annotations
@@ -30,9 +32,26 @@ def pytree_dataclass(cls):
     """
     cls = dataclasses.dataclass(frozen=True)(cls)
     fields = dataclasses.fields(cls)
-    data = [f.name for f in fields if not f.metadata.get("static", False)]
-    meta = [f.name for f in fields if f.metadata.get("static", False)]
-    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    data = tuple(f.name for f in fields if not f.metadata.get("static", False))
+    meta = tuple(f.name for f in fields if f.metadata.get("static", False))
+
+    def flatten_with_keys(obj):
+        children = [(jax.tree_util.GetAttrKey(n), getattr(obj, n)) for n in data]
+        return children, tuple(getattr(obj, n) for n in meta)
+
+    def unflatten(aux, children):
+        obj = object.__new__(cls)
+        for n, v in zip(data, children):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta, aux):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    def flatten(obj):
+        return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in meta)
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    return cls
 
 
 def concrete(value):

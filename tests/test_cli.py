@@ -1,0 +1,75 @@
+"""The ``eha`` CLI: outputs and every bad-input path (one stderr line, exit 2, no file)."""
+
+import json
+
+import pytest
+
+from tuning.cli import main
+
+
+def test_simulate_acceptance_scenario(tmp_path, capsys):
+    out = tmp_path / "m.json"
+    rc = main(["simulate", "--eigs=-27,-31,-1", "--k3", "100", "--k4", "9.6e7", "--switch", "sign", "--friction", "off",
+               "--M", "300", "--axis", "x", "--T", "1", "--dt", "1e-5",
+               "--chen-start", "7.36964256,10.64211111,25.02141364", "--json", str(out)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert d["rms_error"] == pytest.approx(13.6e-3, rel=0.02)
+    for k in ("rms_error", "max_error", "mse", "diverged", "itae", "u_rms", "u_tv", "max_x3_over_Ps", "frac_u_limit"):
+        assert k in d
+    assert "rms_error" in capsys.readouterr().out
+
+
+def test_simulate_grad_plot_and_config(tmp_path):
+    out, png = tmp_path / "g.json", tmp_path / "p.png"
+    rc = main(["simulate", "--config", "configs/paper.toml", "--T", "0.02", "--precision", "f64", "--phi", "1e3",
+               "--control-rate", "10000", "--u-max", "--friction", "on", "--grad", "--json", str(out), "--plot", str(png)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert set(d["grad_mse"]) == {"k0", "k1", "k2", "k3", "k4", "phi"}
+    assert d["settings"]["control_every"] == 10 and d["settings"]["u_max"] == 0.01
+    assert d["settings"]["friction"] == "hard"
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["simulate", "--T", "-1"], ["simulate", "--T", "nan"], ["simulate", "--dt", "abc"], ["simulate", "--eigs", "1,2"],
+     ["simulate", "--eigs=1,-2,-3"], ["simulate", "--eigs=-1,-2,-3", "--k0", "5"], ["simulate", "--k4", "-5"],
+     ["simulate", "--phi", "0"], ["simulate", "--switch", "bang"], ["simulate", "--axis", "w"],
+     ["simulate", "--chen-start", "1,2"], ["simulate", "--control-rate", "30000"], ["simulate", "--u-max", "-0.01"],
+     ["simulate", "--precision", "f16"], ["simulate", "--config", "/does/not/exist.toml"],
+     ["simulate", "--friction", "maybe"], ["simulate", "--T", "1", "--dt", "3e-5"], ["frobnicate"], []],
+)
+def test_bad_input_exits_2_with_one_line_and_no_file(args, tmp_path, capsys):
+    out = tmp_path / "o.json"
+    full = args + (["--json", str(out)] if args and args[0] == "simulate" else [])
+    assert main(full) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("eha: error:"), err
+    assert not out.exists()
+
+
+def test_bad_output_folder(tmp_path, capsys):
+    assert main(["simulate", "--T", "0.01", "--json", str(tmp_path / "no" / "o.json")]) == 2
+    assert "folder does not exist" in capsys.readouterr().err
+
+
+def test_bad_toml_config(tmp_path, capsys):
+    f = tmp_path / "c.toml"
+    f.write_text("[plant]\nm = -3\n")
+    assert main(["simulate", "--config", str(f)]) == 2
+    assert "PlantParams.m" in capsys.readouterr().err
+
+
+def test_help_exits_0(capsys):
+    assert main(["simulate", "--help"]) == 0
+    assert "--chen-start" in capsys.readouterr().out
+
+
+def test_reproduce_writes_figures_and_table(tmp_path):
+    assert main(["reproduce", "--out", str(tmp_path), "--T", "0.05"]) == 0
+    for f in ("fig3_x_tracking.png", "fig4_y_tracking.png", "fig5_z_tracking.png", "metrics.csv", "metrics.md"):
+        assert (tmp_path / f).stat().st_size > 0
+    rows = json.loads((tmp_path / "metrics.json").read_text())["rows"]
+    assert {(r["design"], r["axis"]) for r in rows} == {(d, a) for d in ("placed", "table") for a in "xyz"}

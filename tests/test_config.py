@@ -1,0 +1,36 @@
+import pytest
+
+from ehajax import config_from_dict, load_config
+
+
+def test_paper_config_file(tmp_path):
+    s = config_from_dict(load_config("configs/paper.toml"))
+    assert s.gains.k1 == pytest.approx(827.9166667)
+    assert s.sim.friction == "off" and s.sim.n_steps == 100_000 and s.axis == 0
+
+
+def test_control_rate_and_raw_gains():
+    s = config_from_dict({"sim": {"control_rate": 10e3, "u_max": 0.01, "friction": "hard"},
+                          "controller": {"k0": 837.0, "k1": 1760.0, "k2": 72.0833}})
+    assert s.sim.control_every == 10 and s.sim.u_max == 0.01 and s.eigs is None
+    assert s.gains.k1 == 1760.0
+
+
+@pytest.mark.parametrize(
+    "d,msg",
+    [({"plnat": {}}, "unknown config table"), ({"plant": {"mass": 3}}, "unknown key"),
+     ({"plant": {"m": "heavy"}}, "must be a number"), ({"controller": {"eigs": [-1, -2, -3], "k0": 1}}, "not both"),
+     ({"reference": {"axis": "w"}}, "axis"), ({"reference": {"chen_start": [1, 2]}}, "chen_start"),
+     ({"sim": {"precision": "f16"}}, "precision"), ({"sim": {"control_rate": 3e4}}, "whole number"),
+     ({"controller": {"eigs": [1, -2, -3]}}, "Hurwitz")],
+)
+def test_bad_config(d, msg):
+    with pytest.raises(ValueError, match=msg):
+        config_from_dict(d)
+
+
+def test_bad_toml(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[plant\nm = 1")
+    with pytest.raises(ValueError, match="invalid TOML"):
+        load_config(f)

@@ -1,0 +1,226 @@
+"""The ``eha`` command line: ``eha simulate``, ``eha reproduce``.
+
+Bad input anywhere prints one line ``eha: error: …`` on stderr and exits with status 2,
+without a traceback and without writing a partial output file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
+        raise SystemExit(_fail(message))
+
+
+def _fail(message: str) -> int:
+    print(f"eha: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _floats(n: int | None = None):
+    def parse(text: str):
+        try:
+            vals = [complex(v.replace(" ", "")) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+        if n is not None and len(vals) != n:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}")
+        return [v.real if v.imag == 0 else v for v in vals]
+
+    return parse
+
+
+def _add_sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="F", help="TOML config file (flags override it)")
+    p.add_argument("--T", type=float, help="simulated time [s] (default 1)")
+    p.add_argument("--dt", type=float, help="plant RK4 step [s] (default 1e-5)")
+    p.add_argument("--M", type=float, help="constant disturbance force [N] (default 300)")
+    p.add_argument("--friction", choices=("on", "off", "hard", "smooth"),
+                   help="Karnopp+Stribeck friction: on = hard (default off)")
+    p.add_argument("--control-rate", type=float, metavar="HZ",
+                   help="digital controller rate with ZOH (default: every plant step)")
+    p.add_argument("--u-max", type=float, nargs="?", const=0.01, metavar="A",
+                   help="current limit [A]; bare flag = 0.01 (default: no limit)")
+    p.add_argument("--precision", choices=("f32", "f64"), help="float precision (default f32)")
+
+
+def _sim_overrides(a, d: dict) -> None:
+    plant, sim = d.setdefault("plant", {}), d.setdefault("sim", {})
+    if a.M is not None:
+        plant["M"] = a.M
+    for key in ("T", "dt", "u_max", "precision"):
+        if getattr(a, key) is not None:
+            sim[key] = getattr(a, key)
+    if a.control_rate is not None:
+        sim["control_rate"] = a.control_rate
+    if a.friction is not None:
+        sim["friction"] = {"on": "hard"}.get(a.friction, a.friction)
+
+
+def _load(a) -> dict:
+    from ehajax.config import load_config
+
+    return load_config(a.config) if a.config else {}
+
+
+def _enable_precision(d: dict) -> None:
+    import jax
+
+    if d.get("sim", {}).get("precision") == "f64":
+        jax.config.update("jax_enable_x64", True)
+
+
+def _parser() -> argparse.ArgumentParser:
+    top = _Parser(prog="eha", description="Electro-hydraulic actuator: block-control sliding-mode simulator and tuner.")
+    sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("simulate", help="simulate one closed-loop scenario and print its metrics",
+                       description="Simulate one scenario: plant (27) under control law (24), Chen reference (28).")
+    g = s.add_argument_group("controller")
+    g.add_argument("--eigs", type=_floats(3), metavar="L1,L2,L3",
+                   help="place k0..k2 at these eigenvalues of A_s (default -27,-31,-1)")
+    for k in ("k0", "k1", "k2"):
+        g.add_argument(f"--{k}", type=float, help=f"raw gain {k} (instead of --eigs)")
+    g.add_argument("--k3", type=float, help="z3 block gain (default 100)")
+    g.add_argument("--k4", type=float, help="switching amplitude (default 9.6e7)")
+    g.add_argument("--switch", choices=("sign", "tanh", "sat"), help="switching law (default sign)")
+    g.add_argument("--phi", type=float, help="boundary-layer width of tanh/sat [m/s^3] (default 1e4)")
+    r = s.add_argument_group("reference")
+    r.add_argument("--axis", choices=("x", "y", "z"), help="Chen state used as reference (default x)")
+    r.add_argument("--chen-start", type=_floats(3), metavar="X,Y,Z", help="Chen state at t=0")
+    _add_sim_args(s)
+    o = s.add_argument_group("output")
+    o.add_argument("--json", metavar="OUT", help="write metrics (and gradients) as JSON")
+    o.add_argument("--plot", metavar="OUT.png", help="write a tracking figure")
+    o.add_argument("--grad", action="store_true",
+                   help="also report d(mse)/d(k0..k4, phi) through the smoothed (tanh) loop")
+    s.set_defaults(run=_simulate)
+
+    rp = sub.add_parser("reproduce", help="the paper's Figs 3-5 and a metrics table in results/paper/",
+                        description="Reproduce Figs 3-5: x, y, z tracking for the placed design and the table's gains.")
+    rp.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
+    _add_sim_args(rp)
+    rp.set_defaults(run=_reproduce)
+    return top
+
+
+def _controller_overrides(a, d: dict) -> None:
+    c, ref = d.setdefault("controller", {}), d.setdefault("reference", {})
+    raw = {k: getattr(a, k) for k in ("k0", "k1", "k2") if getattr(a, k) is not None}
+    if a.eigs is not None and raw:
+        raise ValueError("give either --eigs or --k0/--k1/--k2, not both")
+    if a.eigs is not None:
+        for k in ("k0", "k1", "k2"):
+            c.pop(k, None)
+        c["eigs"] = a.eigs
+    if raw:
+        c.pop("eigs", None)
+        c.update(raw)
+    for k in ("k3", "k4", "phi", "switch"):
+        if getattr(a, k) is not None:
+            c[k] = getattr(a, k)
+    if a.axis is not None:
+        ref["axis"] = a.axis
+    if a.chen_start is not None:
+        ref["chen_start"] = a.chen_start
+
+
+def _gains_dict(g) -> dict:
+    return {k: float(getattr(g, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")} | {"switch": g.switch}
+
+
+def _eigs_json(ev) -> list:
+    import numpy as np
+
+    ev = np.asarray(ev)
+    return [float(v) if np.isrealobj(ev) else [float(v.real), float(v.imag)] for v in ev]
+
+
+def _simulate(a) -> int:
+    from tuning.io import atomic_write_json, check_writable
+
+    d = _load(a)
+    _controller_overrides(a, d)
+    _sim_overrides(a, d)
+    for path in (a.json, a.plot):
+        if path:
+            check_writable(path)
+    _enable_precision(d)
+
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    import ehajax as eh
+
+    setup = eh.config_from_dict(d)
+    sim = setup.sim
+    if a.plot:
+        sim = dataclasses.replace(sim, record_every=sim.control_every * max(1, sim.n_steps // (2000 * sim.control_every)))
+        while sim.n_steps % sim.record_every:
+            sim = dataclasses.replace(sim, record_every=sim.record_every - sim.control_every)
+    sc = eh.Scenario(chen0=jnp.asarray(setup.chen_start), axis=setup.axis, plant=setup.plant,
+                     friction=setup.friction, chen=setup.chen)
+    res = eh.simulate(setup.gains, sc, sim)
+    out = res.metrics.as_dict()
+    out["gains"] = _gains_dict(setup.gains)
+    out["eigenvalues"] = _eigs_json(eh.eigenvalues(setup.gains, setup.plant))
+    out["settings"] = {"axis": "xyz"[setup.axis], "chen_start": list(setup.chen_start), "M": float(setup.plant.M),
+                       **{k: getattr(sim, k) for k in ("T", "dt", "control_every", "friction", "u_max", "dtype")}}
+    if a.grad:
+        g_smooth = setup.gains.replace(switch="tanh")
+        grad = jax.jit(jax.grad(lambda g: eh.rollout(g, sc, dataclasses.replace(sim, record_every=0)).metrics.mse))(g_smooth)
+        out["grad_mse"] = {k: float(getattr(grad, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")}
+        out["grad_switch"] = "tanh"
+    if a.plot:
+        from tuning.plots import tracking_figure
+
+        tracking_figure(a.plot, [(f"{setup.gains.switch}, axis {'xyz'[setup.axis]}", res.trajectory)],
+                        f"eha simulate: RMS error {1e3 * out['rms_error']:.3f} mm")
+    if a.json:
+        atomic_write_json(a.json, out)
+    print(f"rms_error {1e3 * out['rms_error']:.4f} mm  max_error {1e3 * out['max_error']:.4f} mm  "
+          f"u_rms {1e3 * out['u_rms']:.3f} mA  diverged {out['diverged']}")
+    if a.grad:
+        print("grad_mse (tanh loop): " + "  ".join(f"{k} {v:.4e}" for k, v in out["grad_mse"].items()))
+    return 0
+
+
+def _reproduce(a) -> int:
+    from pathlib import Path
+
+    d = _load(a)
+    d.setdefault("sim", {}).setdefault("T", 2.0)
+    d["sim"].setdefault("friction", "hard")
+    _sim_overrides(a, d)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _enable_precision(d)
+    from tuning.reproduce import reproduce
+
+    reproduce(d, out)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse exits 0 for --help, 2 (via _Parser.error) for bad input
+        return int(e.code or 0)
+    try:
+        return args.run(args)
+    except ValueError as e:
+        return _fail(str(e))
+    except OSError as e:
+        return _fail(f"{e.strerror or e}: {e.filename}" if e.filename else str(e))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

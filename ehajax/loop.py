@@ -289,15 +289,27 @@ simulate = jax.jit(rollout, static_argnames="config")
 simulate.__doc__ = """Jitted :func:`rollout` for one scenario."""
 
 
-def _batched(gains, scenarios, config, gains_batched=False):
-    g_axis = 0 if gains_batched else None
-    return jax.vmap(rollout, in_axes=(g_axis, 0, None))(gains, scenarios, config)
+def _in_axes(tree, vector_fields=("chen0", "x0")):
+    """0 for leaves that carry a batch axis, None for leaves shared by the whole batch."""
+
+    def axis(path, leaf):
+        base = 1 if any(getattr(k, "name", None) in vector_fields for k in path[:1]) else 0
+        return 0 if jnp.ndim(leaf) > base else None
+
+    return jax.tree_util.tree_map_with_path(axis, tree)
 
 
-simulate_batch = jax.jit(_batched, static_argnames=("config", "gains_batched"))
-simulate_batch.__doc__ = """Jitted ``vmap`` of :func:`rollout` over the leading axis of ``scenarios``
-(and of ``gains`` when ``gains_batched=True``).  Shapes, not values, decide recompilation, so
-any batch of the same size reuses the compiled loop."""
+def _batched(gains, scenarios, config):
+    return jax.vmap(rollout, in_axes=(_in_axes(gains), _in_axes(scenarios), None))(gains, scenarios, config)
+
+
+simulate_batch = jax.jit(_batched, static_argnames="config")
+simulate_batch.__doc__ = """Jitted ``vmap`` of :func:`rollout` over a batch of scenarios (and gains).
+
+Every leaf of ``scenarios`` or ``gains`` with a leading batch axis (``chen0`` of shape (B, 3),
+``plant.M`` of shape (B,), ``gains.k3`` of shape (B,), …) is mapped; leaves without one are
+shared by the whole batch.  Shapes, not values, decide recompilation, so any batch of the same
+shapes reuses the compiled loop."""
 
 
 def stack_scenarios(scenarios) -> Scenario:

@@ -97,12 +97,17 @@ def test_batch_over_gains_and_no_retrace_per_scenario():
     g = paper_placed_gains()
     gb = jax.tree_util.tree_map(lambda v: jnp.stack([v, 2 * v]), g)
     scs = stack_scenarios([PAPER, PAPER])
-    out = simulate_batch(gb, scs, cfg, gains_batched=True).metrics
+    out = simulate_batch(gb, scs, cfg).metrics
     np.testing.assert_allclose(out.mse[1], simulate(jax.tree_util.tree_map(lambda v: 2 * v, g), PAPER, cfg).metrics.mse, rtol=1e-9)
     n0 = simulate_batch._cache_size()
     simulate_batch(g, stack_scenarios([PAPER, PAPER]), cfg)
     simulate_batch(g, stack_scenarios([PAPER, Scenario(chen0=jnp.array([1.0, 2.0, 20.0]), axis=2)]), cfg)
     assert simulate_batch._cache_size() == n0 + 1
+    # Unbatched leaves are shared: only chen0 and M carry the batch axis here.
+    shared = Scenario(chen0=jnp.stack([PAPER.chen0, PAPER.chen0 + 0.5]), plant=PlantParams(M=jnp.array([0.0, 300.0])))
+    m = simulate_batch(g, shared, cfg).metrics
+    one = simulate(g, Scenario(chen0=PAPER.chen0 + 0.5, plant=PlantParams(M=300.0)), cfg).metrics
+    np.testing.assert_allclose(m.mse[1], one.mse, rtol=1e-9)
 
 
 def test_float32_matches_float64():

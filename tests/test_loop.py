@@ -10,6 +10,7 @@ from ehajax import (
     Scenario,
     SimConfig,
     aggregate,
+    b4_bar,
     block_states,
     closed_loop_matrix,
     paper_placed_gains,
@@ -131,6 +132,8 @@ def test_zoh_digital_controller():
     assert SimConfig.control_every_for(10e3, 1e-5) == 10
     r = simulate(g, PAPER, cfg)
     # Recorded currents are the held controller outputs: with the sign law, every one is ±k4/b̄4.
+    mag = np.abs(np.asarray(r.trajectory.u)) * np.asarray(b4_bar(r.trajectory.x, PAPER.plant))
+    np.testing.assert_allclose(mag, g.k4, rtol=1e-9)
     assert not r.metrics.diverged
     cont = simulate(g, PAPER, SimConfig(T=0.2, dt=1e-5, dtype="float64")).metrics
     assert float(r.metrics.rms_error) != float(cont.rms_error)

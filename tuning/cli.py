@@ -49,15 +49,15 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=("f32", "f64"), help="float precision (default f32)")
 
 
+def _copy_given(a, table: dict, names) -> None:
+    """Copy the flags the user gave (not None) into a config table, under the same names."""
+    table.update({n: getattr(a, n) for n in names if getattr(a, n) is not None})
+
+
 def _sim_overrides(a, d: dict) -> None:
-    plant, sim = d.setdefault("plant", {}), d.setdefault("sim", {})
-    if a.M is not None:
-        plant["M"] = a.M
-    for key in ("T", "dt", "u_max", "precision"):
-        if getattr(a, key) is not None:
-            sim[key] = getattr(a, key)
-    if a.control_rate is not None:
-        sim["control_rate"] = a.control_rate
+    _copy_given(a, d.setdefault("plant", {}), ("M",))
+    sim = d.setdefault("sim", {})
+    _copy_given(a, sim, ("T", "dt", "u_max", "precision", "control_rate"))
     if a.friction is not None:
         sim["friction"] = {"on": "hard"}.get(a.friction, a.friction)
 
@@ -121,13 +121,8 @@ def _controller_overrides(a, d: dict) -> None:
     if raw:
         c.pop("eigs", None)
         c.update(raw)
-    for k in ("k3", "k4", "phi", "switch"):
-        if getattr(a, k) is not None:
-            c[k] = getattr(a, k)
-    if a.axis is not None:
-        ref["axis"] = a.axis
-    if a.chen_start is not None:
-        ref["chen_start"] = a.chen_start
+    _copy_given(a, c, ("k3", "k4", "phi", "switch"))
+    _copy_given(a, ref, ("axis", "chen_start"))
 
 
 def _gains_dict(g) -> dict:

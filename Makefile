@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test install reproduce clean
+.PHONY: run test install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)

@@ -49,7 +49,6 @@ class Setup:
     sim: SimConfig
     axis: int
     chen_start: tuple
-    eigs: tuple | None  # the eigenvalues asked for, if the gains were placed
 
 
 def _float(section, key, v):
@@ -90,7 +89,6 @@ def config_from_dict(d: dict) -> Setup:
     switch = c.pop("switch", "sign")
     if "eigs" in c and any(k in c for k in ("k0", "k1", "k2")):
         raise ValueError("give either [controller] eigs or k0/k1/k2, not both")
-    eigs = None
     if "eigs" in c or not any(k in c for k in ("k0", "k1", "k2")):
         eigs = c.pop("eigs", PAPER_EIGS)
         try:
@@ -100,7 +98,6 @@ def config_from_dict(d: dict) -> Setup:
         if np.all(eigs.imag == 0):
             eigs = eigs.real
         gains = place(eigs, plant, switch=switch, **extra)
-        eigs = tuple(eigs.tolist())
     else:
         ks = {k: _float("controller", k, c.pop(k)) for k in ("k0", "k1", "k2") if k in c}
         gains = Gains(switch=switch, **ks, **extra)
@@ -117,7 +114,7 @@ def config_from_dict(d: dict) -> Setup:
     if "T" in s:
         s["T"] = _float("sim", "T", s["T"])
     sim = SimConfig(dt=dt, dtype=PRECISIONS[precision], **s)
-    return Setup(plant, friction, chen, gains, sim, AXES[axis_name], start, eigs)
+    return Setup(plant, friction, chen, gains, sim, AXES[axis_name], start)
 
 
 def load_config(path) -> dict:

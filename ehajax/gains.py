@@ -121,13 +121,13 @@ def place(
     _check_eigs(eigs)
     traced = any(isinstance(v, jax.core.Tracer) for v in (eigs, plant.ks, plant.bd, plant.m))
     # Concrete input: float64 numpy, so exported gains keep full precision without x64.
-    e = jnp.asarray(eigs) if traced else np.asarray(eigs)
+    xp = jnp if traced else np
+    e = xp.asarray(eigs)
     l1, l2, l3 = e[..., 0], e[..., 1], e[..., 2]
     e1 = l1 + l2 + l3
     e2 = l1 * l2 + l1 * l3 + l2 * l3
     e3 = l1 * l2 * l3
     # Π(s − λi) = s³ − e1 s² + e2 s − e3; imaginary parts cancel for a conjugate pair.
-    xp = jnp if traced else np
     k0 = xp.real(-e3)
     k1 = xp.real(e2) - plant.a21
     k2 = xp.real(-e1) - plant.a22

@@ -106,6 +106,17 @@ class SimConfig:
     def n_steps(self) -> int:
         return int(round(self.T / self.dt))
 
+    def recording(self, every: int) -> "SimConfig":
+        """This config recording a trajectory about every ``every`` plant steps.
+
+        Rounded down to a multiple of ``control_every`` that divides the run (at least one
+        controller period), as ``record_every`` requires.
+        """
+        rec = self.control_every * max(1, int(every) // self.control_every)
+        while self.n_steps % rec:
+            rec -= self.control_every
+        return dataclasses.replace(self, record_every=rec)
+
     @staticmethod
     def control_every_for(rate_hz: float, dt: float) -> int:
         """Plant steps per controller sample for a controller at ``rate_hz`` (must divide exactly)."""

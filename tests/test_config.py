@@ -12,7 +12,7 @@ def test_paper_config_file(tmp_path):
 def test_control_rate_and_raw_gains():
     s = config_from_dict({"sim": {"control_rate": 10e3, "u_max": 0.01, "friction": "hard"},
                           "controller": {"k0": 837.0, "k1": 1760.0, "k2": 72.0833}})
-    assert s.sim.control_every == 10 and s.sim.u_max == 0.01 and s.eigs is None
+    assert s.sim.control_every == 10 and s.sim.u_max == 0.01
     assert s.gains.k1 == 1760.0
 
 

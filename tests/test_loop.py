@@ -228,3 +228,12 @@ def test_bad_sim_config(kw):
 def test_bad_scenario(kw):
     with pytest.raises(ValueError):
         Scenario(**{"chen0": jnp.zeros(3), **kw})
+
+
+def test_recording_interval_fits_the_run():
+    assert SimConfig(T=2.0, dt=1e-5).recording(100).record_every == 100
+    c = SimConfig(T=0.00103, dt=1e-5, control_every=1).recording(10)  # 103 steps: only 1 divides
+    assert c.record_every == 1
+    z = SimConfig(T=0.0012, dt=1e-5, control_every=4).recording(50)  # 120 steps, multiples of 4
+    assert z.record_every == 40 and z.n_steps % z.record_every == 0
+    assert SimConfig(T=0.01, dt=1e-5, control_every=10).recording(3).record_every == 10

@@ -157,9 +157,7 @@ def _simulate(a) -> int:
     setup = eh.config_from_dict(d)
     sim = setup.sim
     if a.plot:
-        sim = dataclasses.replace(sim, record_every=sim.control_every * max(1, sim.n_steps // (2000 * sim.control_every)))
-        while sim.n_steps % sim.record_every:
-            sim = dataclasses.replace(sim, record_every=sim.record_every - sim.control_every)
+        sim = sim.recording(sim.n_steps // 2000)  # about 2000 samples for the figure
     sc = eh.Scenario(chen0=jnp.asarray(setup.chen_start), axis=setup.axis, plant=setup.plant,
                      friction=setup.friction, chen=setup.chen)
     res = eh.simulate(setup.gains, sc, sim)

@@ -8,7 +8,6 @@ and the table's raw gains (k1 = 1.76e3, k2 = 72.0833) are simulated on the paper
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 from pathlib import Path
 
@@ -37,9 +36,7 @@ def _fmt_eigs(ev) -> str:
 def reproduce(config: dict, out: Path) -> list[dict]:
     """Run the 2 designs × 3 axes, write figures and ``metrics.{csv,md,json}`` to ``out``."""
     setup = eh.config_from_dict(config)
-    sim = dataclasses.replace(setup.sim, record_every=setup.sim.control_every * max(1, 100 // setup.sim.control_every))
-    if sim.n_steps % sim.record_every:
-        sim = dataclasses.replace(sim, record_every=sim.control_every)
+    sim = setup.sim.recording(100)
     rows = []
     for axis, fig_name in FIGS.items():
         runs = []

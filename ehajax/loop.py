@@ -23,7 +23,7 @@ from .gains import Gains
 from .metrics import Accumulator, Metrics
 from .params import FrictionParams, PlantParams
 from .plant import FRICTION_MODES, simulation_field
-from .reference import ChenParams, chen_field, reference_derivatives
+from .reference import ChenParams, chen_field, reference_derivatives, select_axis
 
 __all__ = [
     "SimConfig",
@@ -185,7 +185,7 @@ class Result:
 def closed_loop_field(y, u, sc: Scenario, mode: str):
     """ẏ of the packed state ``y`` (…, 9) under held current u: plant (27), z0' = x1 − r (17), Chen (28)."""
     x, X = y[..., :5], y[..., 6:9]
-    r = sc.chen.scale * jnp.take(X, sc.axis, axis=-1)
+    r = sc.chen.scale * select_axis(X, sc.axis)
     return jnp.concatenate(
         [
             simulation_field(x, u, sc.plant, sc.friction, mode),
@@ -196,13 +196,27 @@ def closed_loop_field(y, u, sc: Scenario, mode: str):
     )
 
 
+# The scan carries the state as a tuple of 9 scalars, not one (9,) vector: under ``vmap`` that
+# is 9 arrays of shape (B,) (struct of arrays), so every state is a contiguous vector and XLA
+# fuses the RK4 stages into vectorised loops.  A (B, 9) carry makes every state a strided
+# column and ran 2-4x slower (eha bench).  The fields stay plain array functions; the
+# stack/unstack around them is simplified away by XLA.
+def _unstack(a):
+    return tuple(a[..., i] for i in range(a.shape[-1]))
+
+
+def _axpy(y, h, k):
+    return tuple(a + h * b for a, b in zip(y, k))
+
+
 def _rk4(y, u, sc, mode, dt):
-    f = lambda y: closed_loop_field(y, u, sc, mode)  # noqa: E731
+    """One classical RK4 step of :func:`closed_loop_field` on the tuple state ``y``."""
+    f = lambda y: _unstack(closed_loop_field(jnp.stack(y, -1), u, sc, mode))  # noqa: E731
     k1 = f(y)
-    k2 = f(y + (0.5 * dt) * k1)
-    k3 = f(y + (0.5 * dt) * k2)
-    k4 = f(y + dt * k3)
-    return y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    k2 = f(_axpy(y, 0.5 * dt, k1))
+    k3 = f(_axpy(y, 0.5 * dt, k2))
+    k4 = f(_axpy(y, dt, k3))
+    return tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
 
 
 def _cast(tree, dtype):
@@ -214,6 +228,7 @@ def _cast(tree, dtype):
 
 
 def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig):
+    """(u, s, ref) at packed state ``y`` (9,): the sampled control law (24), clipped to u_max."""
     ref = reference_derivatives(y[6:9], sc.axis, sc.chen)
     u, s = control(y[:5], y[5], ref, sc.plant, g)
     if cfg.u_max is not None:
@@ -255,23 +270,25 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     def plant_step(carry, _):
         y, k, u, acc = carry
         y_new = _rk4(y, u, sc, cfg.friction, dt)
-        bad = (
-            ~jnp.all(jnp.isfinite(y_new))
-            | (jnp.abs(y_new[0]) > cfg.max_position)
-            | (jnp.abs(y_new[2]) > ps_bound * sc.plant.Ps)
+        # The sum is non-finite iff some state is; a NaN fails both bounds too.
+        ok = (
+            jnp.isfinite(sum(y_new))
+            & (jnp.abs(y_new[0]) <= cfg.max_position)
+            & (jnp.abs(y_new[2]) <= ps_bound * sc.plant.Ps)
         )
-        diverged = acc.diverged | bad
-        y_new = jnp.where(diverged, y, y_new)  # freeze: metrics stay finite after divergence
+        diverged = acc.diverged | ~ok
+        y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
         k = k + 1
-        e = y_new[0] - sc.chen.scale * jnp.take(y_new[6:9], sc.axis)
-        at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
-        acc = acc.step(k * dt, e, u, jnp.abs(y_new[2]) / sc.plant.Ps, at_limit, diverged)
+        e = y_new[0] - sc.chen.scale * select_axis(jnp.stack(y_new[6:9], -1), sc.axis)
+        acc = acc.step(k * dt, e, jnp.abs(y_new[2]) / sc.plant.Ps, diverged)
         return (y_new, k, u, acc), None
 
     def control_step(carry, _):
         y, k, u_prev, acc = carry
-        u, _, _ = _controller(y, sc, g, cfg)
-        acc = dataclasses.replace(acc, tv_u=acc.tv_u + jnp.abs(u - u_prev))
+        u, _, _ = _controller(jnp.stack(y), sc, g, cfg)
+        # u is held over the period, so its sums are taken once per sample, weighted.
+        at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
+        acc = acc.hold(u, u_prev, at_limit, cfg.control_every)
         if cfg.control_every == 1:
             (y, k, u, acc), _ = plant_step((y, k, u, acc), None)
         else:
@@ -280,9 +297,9 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
 
     def record_step(carry, _):
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
-        return carry, (carry[0], carry[1])
+        return carry, (jnp.stack(carry[0]), carry[1])
 
-    carry0 = (y0, jnp.zeros((), jnp.int32), u0, Accumulator.zeros(dtype))
+    carry0 = (_unstack(y0), jnp.zeros((), jnp.int32), u0, Accumulator.zeros(dtype))
     (yN, kN, uN, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt)
     traj = None

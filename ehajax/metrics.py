@@ -6,6 +6,8 @@ run needs O(1) memory per scenario unless a trajectory is requested.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,18 +46,25 @@ class Accumulator:
         z = jnp.zeros((), dtype)
         return Accumulator(z, z, z, z, z, z, z, jnp.zeros((), bool))
 
-    def step(self, t, e, u, x3_ratio, at_limit, diverged) -> "Accumulator":
-        """Add one plant step: time t [s], error e [m], current u [A], |x3|/Ps, flags."""
+    def step(self, t, e, x3_ratio, diverged) -> "Accumulator":
+        """Add one plant step: time t [s], error e [m], |x3|/Ps, divergence flag."""
         ae = jnp.abs(e)
-        return Accumulator(
+        return dataclasses.replace(
+            self,
             sum_e2=self.sum_e2 + e * e,
             max_e=jnp.maximum(self.max_e, ae),
             sum_te=self.sum_te + t * ae,
-            sum_u2=self.sum_u2 + u * u,
-            tv_u=self.tv_u,
             max_x3=jnp.maximum(self.max_x3, x3_ratio),
-            n_limit=self.n_limit + at_limit.astype(e.dtype),
             diverged=diverged,
+        )
+
+    def hold(self, u, u_prev, at_limit, n: int) -> "Accumulator":
+        """Add one controller sample: current u [A] held for ``n`` plant steps after u_prev."""
+        return dataclasses.replace(
+            self,
+            sum_u2=self.sum_u2 + n * u * u,
+            tv_u=self.tv_u + jnp.abs(u - u_prev),
+            n_limit=self.n_limit + n * at_limit.astype(u.dtype),
         )
 
     def finish(self, n_steps: int, dt: float) -> "Metrics":

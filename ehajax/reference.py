@@ -59,6 +59,11 @@ def _lie_derivatives(X, p: ChenParams):
     return jnp.stack([X, f(X), d2(X), d3])
 
 
+def select_axis(X, axis):
+    """``X[..., axis]`` for an axis 0/1/2 that may be traced, as a select (no gather: it vectorises)."""
+    return jnp.where(axis == 0, X[..., 0], jnp.where(axis == 1, X[..., 1], X[..., 2]))
+
+
 def reference_derivatives(X, axis, p: ChenParams = ChenParams()):
     """Exact ``(r, ṙ, r̈, r⃛)`` [m, m/s, m/s², m/s³] of the reference at Chen state ``X``.
 
@@ -72,7 +77,7 @@ def reference_derivatives(X, axis, p: ChenParams = ChenParams()):
         Array of shape (4,).
     """
     d = _lie_derivatives(X, p)
-    return p.scale * jnp.take(d, axis, axis=1)
+    return p.scale * select_axis(d, axis)
 
 
 def _chen_numpy(X, p: ChenParams):

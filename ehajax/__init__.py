@@ -23,6 +23,7 @@ from .loop import (
     Scenario,
     SimConfig,
     Trajectory,
+    batch_in_axes,
     closed_loop_field,
     rollout,
     simulate,
@@ -30,8 +31,16 @@ from .loop import (
     stack_scenarios,
 )
 from .metrics import METRIC_NAMES, Metrics, aggregate
+from .parallel import BATCH_AXIS, batch_mesh, pad_batch, shard_batch
 from .params import FrictionParams, PlantParams
-from .plant import FRICTION_MODES, design_field, friction_force, flow_root, simulation_field
+from .plant import (
+    FRICTION_MODES,
+    design_field,
+    flow_root,
+    friction_force,
+    simulation_field,
+    simulation_rates,
+)
 from .reference import (
     AXES,
     PAPER_CHEN_START,
@@ -39,6 +48,8 @@ from .reference import (
     ChenParams,
     chen_field,
     reference_derivatives,
+    chen_rates,
+    pick_axis,
     sample_segments,
 )
 

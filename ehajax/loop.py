@@ -22,8 +22,8 @@ from .controller import control
 from .gains import Gains
 from .metrics import Accumulator, Metrics
 from .params import FrictionParams, PlantParams
-from .plant import FRICTION_MODES, simulation_field
-from .reference import ChenParams, chen_field, reference_derivatives, select_axis
+from .plant import FRICTION_MODES, simulation_field, simulation_rates
+from .reference import ChenParams, chen_field, chen_rates, pick_axis, reference_derivatives
 
 __all__ = [
     "SimConfig",
@@ -35,6 +35,7 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "stack_scenarios",
+    "batch_in_axes",
     "N_STATE",
 ]
 
@@ -58,6 +59,9 @@ class SimConfig:
             ``control_every``), or 0 to record nothing.
         max_position: |x1| above this [m] marks a scenario diverged.
         max_pressure_ratio: |x3|/Ps above this marks a scenario diverged.
+        checkpoint: rematerialise each controller period in reverse mode (``jax.checkpoint``):
+            ``grad`` then stores one carry per controller sample instead of every RK4
+            intermediate of every plant step, for about one extra forward pass.
     """
 
     T: float = 1.0
@@ -69,6 +73,7 @@ class SimConfig:
     record_every: int = 0
     max_position: float = 1.0
     max_pressure_ratio: float = 10.0
+    checkpoint: bool = False
 
     def __post_init__(self):
         for name in ("T", "dt", "max_position", "max_pressure_ratio"):
@@ -185,7 +190,7 @@ class Result:
 def closed_loop_field(y, u, sc: Scenario, mode: str):
     """ẏ of the packed state ``y`` (…, 9) under held current u: plant (27), z0' = x1 − r (17), Chen (28)."""
     x, X = y[..., :5], y[..., 6:9]
-    r = sc.chen.scale * select_axis(X, sc.axis)
+    r = sc.chen.scale * pick_axis(sc.axis, X[..., 0], X[..., 1], X[..., 2])
     return jnp.concatenate(
         [
             simulation_field(x, u, sc.plant, sc.friction, mode),
@@ -209,9 +214,16 @@ def _axpy(y, h, k):
     return tuple(a + h * b for a, b in zip(y, k))
 
 
+def _rates(y, u, sc: Scenario, mode: str):
+    """:func:`closed_loop_field` on the tuple state ``y``: a tuple of the 9 rates."""
+    x1, X = y[0], y[6:9]
+    r = sc.chen.scale * pick_axis(sc.axis, *X)
+    return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode), x1 - r, *chen_rates(*X, sc.chen))
+
+
 def _rk4(y, u, sc, mode, dt):
     """One classical RK4 step of :func:`closed_loop_field` on the tuple state ``y``."""
-    f = lambda y: _unstack(closed_loop_field(jnp.stack(y, -1), u, sc, mode))  # noqa: E731
+    f = lambda y: _rates(y, u, sc, mode)  # noqa: E731
     k1 = f(y)
     k2 = f(_axpy(y, 0.5 * dt, k1))
     k3 = f(_axpy(y, 0.5 * dt, k2))
@@ -279,7 +291,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         diverged = acc.diverged | ~ok
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
         k = k + 1
-        e = y_new[0] - sc.chen.scale * select_axis(jnp.stack(y_new[6:9], -1), sc.axis)
+        e = y_new[0] - sc.chen.scale * pick_axis(sc.axis, *y_new[6:9])
         acc = acc.step(k * dt, e, jnp.abs(y_new[2]) / sc.plant.Ps, diverged)
         return (y_new, k, u, acc), None
 
@@ -294,6 +306,9 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         else:
             (y, k, u, acc), _ = jax.lax.scan(plant_step, (y, k, u, acc), None, cfg.control_every)
         return (y, k, u, acc), None
+
+    if cfg.checkpoint:
+        control_step = jax.checkpoint(control_step)
 
     def record_step(carry, _):
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
@@ -317,8 +332,8 @@ simulate = jax.jit(rollout, static_argnames="config")
 simulate.__doc__ = """Jitted :func:`rollout` for one scenario."""
 
 
-def _in_axes(tree, vector_fields=("chen0", "x0")):
-    """0 for leaves that carry a batch axis, None for leaves shared by the whole batch."""
+def batch_in_axes(tree, vector_fields=("chen0", "x0")):
+    """``vmap`` in_axes of a Scenario or Gains: 0 for leaves with a batch axis, None for shared ones."""
 
     def axis(path, leaf):
         base = 1 if any(getattr(k, "name", None) in vector_fields for k in path[:1]) else 0
@@ -328,7 +343,7 @@ def _in_axes(tree, vector_fields=("chen0", "x0")):
 
 
 def _batched(gains, scenarios, config):
-    return jax.vmap(rollout, in_axes=(_in_axes(gains), _in_axes(scenarios), None))(gains, scenarios, config)
+    return jax.vmap(rollout, in_axes=(batch_in_axes(gains), batch_in_axes(scenarios), None))(gains, scenarios, config)
 
 
 simulate_batch = jax.jit(_batched, static_argnames="config")

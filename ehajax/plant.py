@@ -16,6 +16,7 @@ __all__ = [
     "friction_force",
     "flow_root",
     "simulation_field",
+    "simulation_rates",
     "design_field",
 ]
 
@@ -57,9 +58,8 @@ def flow_root(x3, x4, p: PlantParams):
     return jnp.sqrt(jnp.maximum(rad, RADICAND_FLOOR * p.Ps))
 
 
-def _mechanics(x, p: PlantParams, fr: FrictionParams, mode: str):
+def _mechanics(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str):
     """(ẋ1, ẋ2, ẋ3) shared by both models, eqs (2), (3), (6)."""
-    x1, x2, x3, x4 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - p.M
     dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / p.m
     dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * flow_root(x3, x4, p) * x4
@@ -75,10 +75,17 @@ def simulation_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"
     Returns:
         ẋ, shape (..., 5).
     """
-    dx1, dx2, dx3 = _mechanics(x, p, fr, mode)
-    x4, x5 = x[..., 3], x[..., 4]
-    dx5 = -p.cn * x4 - p.bn * x5 + p.an * u
-    return jnp.stack([dx1, dx2, dx3, x5, dx5], -1)
+    return jnp.stack(simulation_rates(*(x[..., i] for i in range(5)), u, p, fr, mode), -1)
+
+
+def simulation_rates(x1, x2, x3, x4, x5, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):
+    """:func:`simulation_field` on separate state arrays: returns the tuple (ẋ1, …, ẋ5).
+
+    The closed loop calls this form, so a batch keeps one contiguous array per state.
+    """
+    dx1, dx2, dx3 = _mechanics(x1, x2, x3, x4, p, fr, mode)
+    dx5 = -p.cn * x4 - p.bn * x5 + p.an * u  # eq (7)
+    return dx1, dx2, dx3, x5, dx5
 
 
 def design_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):
@@ -90,6 +97,6 @@ def design_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):
     Returns:
         ẋ, shape (..., 4).
     """
-    dx1, dx2, dx3 = _mechanics(x, p, fr, mode)
+    dx1, dx2, dx3 = _mechanics(*(x[..., i] for i in range(4)), p, fr, mode)
     dx4 = (-x[..., 3] + p.Ka * u) / p.tau
     return jnp.stack([dx1, dx2, dx3, dx4], -1)

@@ -47,8 +47,12 @@ class ChenParams:
 
 def chen_field(X, p: ChenParams = ChenParams()):
     """Chen vector field, eq (28).  ``X``: shape (..., 3) → same shape [1/s]."""
-    x, y, z = X[..., 0], X[..., 1], X[..., 2]
-    return jnp.stack([p.a * (y - x), (p.c - p.a) * x - x * z + p.c * y, x * y - p.b * z], -1)
+    return jnp.stack(chen_rates(X[..., 0], X[..., 1], X[..., 2], p), -1)
+
+
+def chen_rates(x, y, z, p: ChenParams = ChenParams()):
+    """:func:`chen_field` on separate coordinates: returns (ẋ, ẏ, ż), eq (28)."""
+    return p.a * (y - x), (p.c - p.a) * x - x * z + p.c * y, x * y - p.b * z
 
 
 def _lie_derivatives(X, p: ChenParams):
@@ -59,9 +63,9 @@ def _lie_derivatives(X, p: ChenParams):
     return jnp.stack([X, f(X), d2(X), d3])
 
 
-def select_axis(X, axis):
-    """``X[..., axis]`` for an axis 0/1/2 that may be traced, as a select (no gather: it vectorises)."""
-    return jnp.where(axis == 0, X[..., 0], jnp.where(axis == 1, X[..., 1], X[..., 2]))
+def pick_axis(axis, x, y, z):
+    """``(x, y, z)[axis]`` for an axis 0/1/2 that may be traced, as a select (no gather: it vectorises)."""
+    return jnp.where(axis == 0, x, jnp.where(axis == 1, y, z))
 
 
 def reference_derivatives(X, axis, p: ChenParams = ChenParams()):
@@ -77,7 +81,7 @@ def reference_derivatives(X, axis, p: ChenParams = ChenParams()):
         Array of shape (4,).
     """
     d = _lie_derivatives(X, p)
-    return p.scale * select_axis(d, axis)
+    return p.scale * pick_axis(axis, d[:, 0], d[:, 1], d[:, 2])
 
 
 def _chen_numpy(X, p: ChenParams):

@@ -1,4 +1,4 @@
-"""The ``eha`` command line: ``eha simulate``, ``eha reproduce``.
+"""The ``eha`` command line: ``eha simulate``, ``reproduce``, ``bench``, ``tune``, ``export``, ``check-grad``.
 
 Bad input anywhere prints one line ``eha: error: …`` on stderr and exits with status 2,
 without a traceback and without writing a partial output file.
@@ -106,6 +106,13 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
     _add_sim_args(rp)
     rp.set_defaults(run=_reproduce)
+
+    b = sub.add_parser("bench", help="measure forward/gradient speed, baselines and step-size accuracy",
+                       description="Benchmark the batched loop; writes bench.json and bench.md (see README).")
+    b.add_argument("--quick", action="store_true", help="short runs (under 3 minutes)")
+    b.add_argument("--json", metavar="OUT", help="also write the figures to this JSON file")
+    b.add_argument("--out", default="results/bench", help="folder for bench.json / bench.md (default results/bench)")
+    b.set_defaults(run=_bench)
     return top
 
 
@@ -201,7 +208,45 @@ def _reproduce(a) -> int:
     return 0
 
 
+def _bench(a) -> int:
+    from pathlib import Path
+
+    from tuning.io import atomic_write_json, atomic_write_text, check_writable
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if a.json:
+        check_writable(a.json)
+    from tuning.bench import markdown, run_bench
+
+    r = run_bench(quick=a.quick, progress=lambda msg: print(msg, flush=True))
+    name = "bench_quick" if a.quick else "bench"
+    atomic_write_json(out / f"{name}.json", r)
+    atomic_write_text(out / f"{name}.md", markdown(r))
+    if a.json:
+        atomic_write_json(a.json, r)
+    print(f"ns/traj-step {r['ns_per_traj_step']:.2f}  vs_scipy {r['vs_scipy']:.0f}x  vs_numpy {r['vs_numpy']:.0f}x  "
+          f"grad/forward {r['grad_over_forward']:.2f} ({r['grad_mode']})  grad mem {r['grad_peak_mem_gib']:.3f} GiB  "
+          f"wall {r['wall_s']:.0f} s -> {out / name}.json")
+    return 0
+
+
+def use_host_cores() -> None:
+    """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded.
+
+    Respects a device count the user already put in ``XLA_FLAGS``; has no effect once JAX has
+    initialised its backend (as inside the test process).
+    """
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def main(argv=None) -> int:
+    use_host_cores()
     parser = _parser()
     try:
         args = parser.parse_args(argv)

@@ -1,0 +1,70 @@
+"""Spread a batch of scenarios over devices: the scenario axis sharded on a 1-D mesh.
+
+Every scenario is independent, so the batched loop partitions along the scenario axis with no
+communication; only a batch reduction (a mean objective, its gradient) all-reduces.  On a CPU
+host, two or more devices come from ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+(set before JAX starts; ``eha`` does it for you), and each runs on its own core.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .loop import batch_in_axes
+
+__all__ = ["batch_mesh", "pad_batch", "shard_batch", "BATCH_AXIS"]
+
+BATCH_AXIS = "batch"
+
+
+def batch_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named ``"batch"`` over ``devices`` (default: every device of every process)."""
+    devs = np.asarray(jax.devices() if devices is None else devices)
+    return Mesh(devs.reshape(-1), (BATCH_AXIS,))
+
+
+def _batch_size(tree) -> int:
+    axes = jax.tree_util.tree_leaves(batch_in_axes(tree), is_leaf=lambda a: a is None)
+    sizes = {np.shape(leaf)[0] for leaf, ax in zip(jax.tree_util.tree_leaves(tree), axes) if ax == 0}
+    if len(sizes) != 1:
+        raise ValueError(f"expected one batch size on the batched leaves, got {sorted(sizes)}")
+    return sizes.pop()
+
+
+def pad_batch(tree, multiple: int):
+    """Pad the batch axis to a multiple of ``multiple`` by repeating the last scenario.
+
+    Returns ``(padded, n)`` with ``n`` the original batch size; drop rows ``n:`` of the outputs.
+    """
+    n = _batch_size(tree)
+    extra = -n % multiple
+
+    def pad(leaf, ax):
+        if ax is None or extra == 0:
+            return leaf
+        leaf = jnp.asarray(leaf)
+        return jnp.concatenate([leaf, jnp.repeat(leaf[-1:], extra, axis=0)])
+
+    return jax.tree_util.tree_map(pad, tree, batch_in_axes(tree), is_leaf=lambda a: a is None), n
+
+
+def shard_batch(tree, mesh: Mesh | None = None):
+    """Place ``tree`` on ``mesh``: batched leaves split along their first axis, the rest replicated.
+
+    The batch size must be a multiple of the mesh size (see :func:`pad_batch`).
+    """
+    mesh = batch_mesh() if mesh is None else mesh
+    split = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+    whole = NamedSharding(mesh, PartitionSpec())
+    n = _batch_size(tree)
+    if n % mesh.size:
+        raise ValueError(f"batch of {n} does not split over {mesh.size} devices; pad_batch it first")
+    return jax.tree_util.tree_map(
+        lambda leaf, ax: jax.device_put(leaf, split if ax == 0 else whole),
+        tree,
+        batch_in_axes(tree),
+        is_leaf=lambda a: a is None,
+    )

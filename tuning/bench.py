@@ -1,0 +1,285 @@
+"""``eha bench``: forward throughput, gradient modes, outside baselines and step-size accuracy.
+
+Every number comes from a run in this process; ratios are measured side by side in the same run
+(the machines are shared and noisy, so compare ratios, not seconds across runs).  Timings take
+the best of a few repeats of an already compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ehajax as eh
+
+__all__ = ["run_bench", "markdown"]
+
+DT = 1e-5
+TARGETS = {
+    "ns_per_traj_step": ("<=", 5.0),
+    "vs_scipy": (">=", 1000.0),
+    "grad_over_forward": ("<=", 4.0),
+    "grad_peak_mem_gib": ("<=", 2.0),
+    "compile_s": ("<=", 10.0),
+}
+
+
+def _best(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t)
+    return min(ts)
+
+
+def _scenarios(n: int, dtype, seed: int = 0, split: str = "train", M=None):
+    """n Chen segments cycling x, y, z, with M spread over [0, 600] N unless given."""
+    M = np.linspace(0.0, 600.0, n) if M is None else np.full(n, float(M))
+    return eh.Scenario(
+        chen0=jnp.asarray(eh.sample_segments(n, seed=seed, split=split), dtype),
+        axis=jnp.asarray(np.arange(n) % 3, jnp.int32),
+        plant=eh.PlantParams(M=jnp.asarray(M, dtype)),
+    )
+
+
+def _placed(switch: str):
+    return eh.paper_placed_gains(switch=switch, phi=1e3)
+
+
+def _spread(sc):
+    """Shard the batch over every device (padding to a multiple); returns (scenarios, n_real)."""
+    n_dev, n = len(jax.devices()), sc.chen0.shape[0]
+    if n_dev == 1 or n < n_dev:
+        return sc, n
+    padded, n = eh.pad_batch(sc, n_dev)
+    return eh.shard_batch(padded), n
+
+
+def _forward(B: int, n_steps: int, dtype: str, cfg_kw: dict, switch: str = "sign", repeats: int = 3) -> dict:
+    cfg = eh.SimConfig(T=n_steps * DT, dt=DT, dtype=dtype, **cfg_kw)
+    sc, _ = _spread(_scenarios(B, jnp.dtype(dtype)))
+    g = _placed(switch)
+    t0 = time.perf_counter()
+    compiled = eh.simulate_batch.lower(g, sc, cfg).compile()
+    compile_s = time.perf_counter() - t0
+    t = _best(lambda: compiled(g, sc), repeats)
+    steps = B * cfg.n_steps
+    return {
+        "batch": B, "dtype": dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t,
+        "ns_per_traj_step": 1e9 * t / steps, "traj_steps_per_s": steps / t,
+        "traj_s_per_s": steps * DT / t,
+    }
+
+
+def forward_table(quick: bool, progress) -> list[dict]:
+    """Validation setting (10 kHz ZOH, hard friction, ±10 mA, sign law) at batch 1…4096, f32/f64."""
+    budget, lo, hi = (4e6, 1000, 20000) if quick else (3e7, 2000, 100000)
+    kw = dict(control_every=10, friction="hard", u_max=0.01)
+    rows = []
+    for dtype in ("float32", "float64"):
+        for B in (1, 64, 1024, 4096):
+            n = int(np.clip(budget / B, lo, hi)) // 10 * 10
+            rows.append(_forward(B, n, dtype, kw))
+            progress(f"forward {dtype} B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
+    return rows
+
+
+def _objective(g, sc, cfg):
+    """Mean MSE over the batch [mm²]; the gains are broadcast to the batch first, so reverse
+    mode accumulates per-scenario cotangents and reduces once at the end (not every step)."""
+    B = sc.chen0.shape[0]
+    g = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,)), g)
+    return 1e6 * jnp.mean(eh.simulate_batch(g, sc, cfg).metrics.mse)
+
+
+def _theta(g):
+    leaves, tdef = jax.tree_util.tree_flatten(g)
+    return jnp.stack([jnp.asarray(v, jnp.float32) for v in leaves]), tdef
+
+
+def _grad_fns(tdef):
+    def as_fn(f):
+        return lambda th, sc, cfg: f(jax.tree_util.tree_unflatten(tdef, list(th)), sc, cfg)
+
+    obj = as_fn(_objective)
+    return {
+        "forward": jax.jit(obj, static_argnums=2),
+        "reverse": jax.jit(jax.grad(obj), static_argnums=2),
+        "checkpoint": jax.jit(jax.grad(obj), static_argnums=2),  # with SimConfig.checkpoint
+        "jacfwd": jax.jit(jax.jacfwd(obj), static_argnums=2),
+    }
+
+
+def gradient_table(quick: bool, progress, B: int = 256) -> dict:
+    """Gradient of the batch objective (tanh law, smooth friction) in three modes vs forward.
+
+    Times use a short run; peak memory is XLA's buffer assignment for the full 1e5 steps × B
+    (arguments + outputs + temporaries, compiled for one device so it is the whole footprint).
+    """
+    th, tdef = _theta(_placed("tanh"))
+    fns = _grad_fns(tdef)
+    T = 0.02 if quick else 0.1
+    base = eh.SimConfig(T=T, dt=DT, control_every=10, friction="smooth", u_max=0.01)
+    sc, _ = _spread(_scenarios(B, jnp.float32))
+    sc1 = _scenarios(B, jnp.float32)
+    out, grads = {}, {}
+    for mode, fn in fns.items():
+        cfg = dataclasses.replace(base, checkpoint=mode == "checkpoint")
+        compiled = fn.lower(th, sc, cfg).compile()
+        t = _best(lambda: compiled(th, sc), 3)
+        grads[mode] = np.asarray(compiled(th, sc))
+        full = dataclasses.replace(cfg, T=1.0)
+        ma = fn.lower(th, sc1, full).compile().memory_analysis()
+        mem = (ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) / 2**30
+        out[mode] = {"run_s": t, "peak_mem_gib_1e5x256": mem}
+        progress(f"gradient {mode}: {t:.3f} s, {mem:.3f} GiB at 1e5 steps x {B}")
+    for mode in out:
+        out[mode]["over_forward"] = out[mode]["run_s"] / out["forward"]["run_s"]
+        if mode != "forward":
+            ref = grads["jacfwd"]
+            out[mode]["max_rel_diff_vs_jacfwd"] = float(np.max(np.abs(grads[mode] - ref) / (np.abs(ref) + 1e-30)))
+    return {"batch": B, "steps": base.n_steps, "modes": out}
+
+
+def baselines(quick: bool, progress) -> dict:
+    """Ours vs plain NumPy RK4 vs SciPy RK45 on one loop: tanh, smooth friction, control each step."""
+    from tuning.baselines import numpy_rk4, scipy_rk45
+
+    g = _placed("tanh")
+    kw = dict(control_every=1, friction="smooth", u_max=0.01)
+    ours = _forward(4096, 2000 if quick else 10000, "float32", kw, switch="tanh")
+    progress(f"ours (same loop): {ours['ns_per_traj_step']:.1f} ns/traj-step")
+    X = eh.sample_segments(1024, seed=0)
+    ax = np.arange(1024) % 3
+    n_np = 20 if quick else 100
+    t = _best(lambda: numpy_rk4(g, X, ax, n_np * DT, DT), 1)
+    numpy_ns = 1e9 * t / (1024 * n_np)
+    progress(f"numpy RK4 (B=1024): {numpy_ns:.1f} ns/traj-step")
+    T_sp = 0.01 if quick else 0.05
+    t0 = time.perf_counter()
+    _, nfev = scipy_rk45(g, X[0], ax[0], T_sp)
+    t_sp = time.perf_counter() - t0
+    scipy_ns = 1e9 * t_sp / (T_sp / DT)  # per dt-equivalent step of simulated time
+    progress(f"scipy RK45 (1 trajectory): {T_sp / t_sp:.3f} simulated s per s")
+    return {
+        "setting": "tanh phi=1e3, smooth friction, control every step, u_max 10 mA, placed gains",
+        "ours_ns_per_traj_step": ours["ns_per_traj_step"], "ours_traj_s_per_s": ours["traj_s_per_s"],
+        "numpy_ns_per_traj_step": numpy_ns, "numpy_traj_s_per_s": DT * 1e9 / numpy_ns,
+        "scipy_traj_s_per_s": T_sp / t_sp, "scipy_nfev": nfev, "scipy_simulated_s": T_sp,
+        "scipy_ns_per_dt_of_sim": scipy_ns,
+        "vs_numpy": numpy_ns / ours["ns_per_traj_step"],
+        "vs_scipy": ours["traj_s_per_s"] / (T_sp / t_sp),
+    }
+
+
+def step_size_study(quick: bool, progress) -> dict:
+    """Largest plant dt whose RMS stays within 1 % of the dt → 0 value, per switching law.
+
+    Held-out segments (2 per axis), M = 300 N, 10 kHz ZOH, hard friction, ±10 mA, float64; the
+    reference is dt = 1e-6 s.  dt must divide the 1e-4 s controller period.
+    """
+    T = 0.2 if quick else 1.0
+    dts = [1e-6, 5e-6, 1e-5, 2e-5, 5e-5, 1e-4] if quick else [1e-6, 2e-6, 5e-6, 1e-5, 2e-5, 2.5e-5, 5e-5, 1e-4]
+    sc = _scenarios(6, jnp.float64, seed=0, split="heldout", M=300.0)
+    out = {"T": T, "n_scenarios": 6, "dts": dts, "laws": {}}
+    for switch in ("tanh", "sign"):
+        g = _placed(switch)
+        rms = []
+        for dt in dts:
+            cfg = eh.SimConfig(T=T, dt=dt, control_every=int(round(1e-4 / dt)), friction="hard", u_max=0.01,
+                               dtype="float64")
+            m = eh.simulate_batch(g, sc, cfg).metrics
+            rms.append(np.where(np.asarray(m.diverged), np.inf, np.asarray(m.rms_error)))
+        rms = np.array(rms)
+        rel = np.abs(rms - rms[0]) / rms[0]
+        worst = np.max(rel, axis=1)
+        ok = [bool(w <= 0.01) for w in worst]
+        largest = dts[0]
+        for dt, good in zip(dts, ok):
+            if not good:
+                break
+            largest = dt
+        out["laws"][switch] = {"mean_rms_mm": (1e3 * rms.mean(axis=1)).tolist(),
+                               "worst_rel_err": worst.tolist(), "largest_dt_within_1pct": largest}
+        progress(f"step size, {switch}: largest dt within 1 % = {largest:g} s")
+    return out
+
+
+def run_bench(quick: bool = False, progress=print) -> dict:
+    """Run every section; needs float64 for the f64 rows and the step-size study, so it turns on
+    ``jax_enable_x64`` (float32 runs stay float32: the loop casts every input)."""
+    jax.config.update("jax_enable_x64", True)
+    t0 = time.perf_counter()
+    fwd = forward_table(quick, progress)
+    grad = gradient_table(quick, progress)
+    base = baselines(quick, progress)
+    steps = step_size_study(quick, progress)
+    f32_big = [r for r in fwd if r["dtype"] == "float32" and r["batch"] >= 1024]
+    best_mode = min((m for m in grad["modes"] if m != "forward"), key=lambda m: grad["modes"][m]["over_forward"])
+    head = {
+        "ns_per_traj_step": min(r["ns_per_traj_step"] for r in f32_big),
+        "traj_s_per_s": max(r["traj_s_per_s"] for r in f32_big),
+        "vs_scipy": base["vs_scipy"],
+        "vs_numpy": base["vs_numpy"],
+        "grad_mode": best_mode,
+        "grad_over_forward": grad["modes"][best_mode]["over_forward"],
+        "grad_peak_mem_gib": grad["modes"][best_mode]["peak_mem_gib_1e5x256"],
+        "compile_s": max(r["compile_s"] for r in fwd),
+    }
+    met = {k: (head[k] <= v if op == "<=" else head[k] >= v) for k, (op, v) in TARGETS.items()}
+    return {
+        **head,
+        "targets": {k: {"target": f"{op} {v:g}", "met": met[k]} for k, (op, v) in TARGETS.items()},
+        "quick": quick, "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
+        "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0,
+        "forward": fwd, "gradient": grad, "baselines": base, "step_size": steps,
+    }
+
+
+def markdown(r: dict) -> str:
+    lines = [
+        f"# eha bench{' --quick' if r['quick'] else ''}",
+        "",
+        f"{r['devices']} {r['platform']} device(s), jax {r['jax']}, ehajax {r['ehajax']}, wall {r['wall_s']:.0f} s. "
+        "Regenerate with `eha bench`.",
+        "",
+        "## Targets",
+        "",
+        "| figure | value | target | met |",
+        "|---|---|---|---|",
+    ]
+    for k, t in r["targets"].items():
+        lines.append(f"| {k} | {r[k]:.4g} | {t['target']} | {'yes' if t['met'] else 'no'} |")
+    lines += ["", f"Best gradient mode: `{r['grad_mode']}`.", "",
+              "## Forward (10 kHz ZOH, hard friction, sign law, dt = 1e-5 s)", "",
+              "| dtype | batch | steps | ns / traj-step | traj-s / s | compile s |", "|---|---|---|---|---|---|"]
+    for f in r["forward"]:
+        lines.append(f"| {f['dtype']} | {f['batch']} | {f['steps']} | {f['ns_per_traj_step']:.2f} | "
+                     f"{f['traj_s_per_s']:.1f} | {f['compile_s']:.2f} |")
+    g = r["gradient"]
+    lines += ["", f"## Gradient of the batch objective ({g['batch']} trajectories, {g['steps']} steps; "
+              "memory for 1e5 steps)", "", "| mode | time / forward | peak memory GiB | max rel. diff vs jacfwd |",
+              "|---|---|---|---|"]
+    for m, v in g["modes"].items():
+        lines.append(f"| {m} | {v['over_forward']:.2f} | {v["peak_mem_gib_1e5x256"]:.4g} | "
+                     f"{v.get('max_rel_diff_vs_jacfwd', float('nan')):.1e} |")
+    b = r["baselines"]
+    lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",
+              "|---|---|---|",
+              f"| ehajax (f32, batch 4096) | {b['ours_traj_s_per_s']:.1f} | 1 |",
+              f"| NumPy RK4 (f64, batch 1024) | {b['numpy_traj_s_per_s']:.3f} | {b['vs_numpy']:.0f} |",
+              f"| SciPy solve_ivp RK45 (1 trajectory) | {b['scipy_traj_s_per_s']:.4f} | {b['vs_scipy']:.0f} |"]
+    s = r["step_size"]
+    lines += ["", f"## Step size (T = {s['T']} s, {s['n_scenarios']} held-out segments, 10 kHz ZOH, hard friction, "
+              "f64; worst relative RMS change vs dt = 1e-6 s)", "",
+              "| dt [s] | " + " | ".join(s["laws"]) + " |", "|---|" + "---|" * len(s["laws"])]
+    for i, dt in enumerate(s["dts"]):
+        lines.append(f"| {dt:g} | " + " | ".join(f"{v['worst_rel_err'][i]:.2e}" for v in s["laws"].values()) + " |")
+    lines += ["", "Largest dt within 1 %: " + ", ".join(f"{k} {v['largest_dt_within_1pct']:g} s"
+                                                      for k, v in s["laws"].items()), ""]
+    return "\n".join(lines)

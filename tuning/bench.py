@@ -266,7 +266,7 @@ def markdown(r: dict) -> str:
               "memory for 1e5 steps)", "", "| mode | time / forward | peak memory GiB | max rel. diff vs jacfwd |",
               "|---|---|---|---|"]
     for m, v in g["modes"].items():
-        lines.append(f"| {m} | {v['over_forward']:.2f} | {v["peak_mem_gib_1e5x256"]:.4g} | "
+        lines.append(f"| {m} | {v['over_forward']:.2f} | {v['peak_mem_gib_1e5x256']:.4g} | "
                      f"{v.get('max_rel_diff_vs_jacfwd', float('nan')):.1e} |")
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",

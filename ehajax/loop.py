@@ -59,6 +59,7 @@ class SimConfig:
             ``control_every``), or 0 to record nothing.
         max_position: |x1| above this [m] marks a scenario diverged.
         max_pressure_ratio: |x3|/Ps above this marks a scenario diverged.
+        pressure_margin: |x3|/Ps above this counts in ``Metrics.x3_over_rms`` (a penalty).
         checkpoint: rematerialise each controller period in reverse mode (``jax.checkpoint``):
             ``grad`` then stores one carry per controller sample instead of every RK4
             intermediate of every plant step, for about one extra forward pass.
@@ -74,9 +75,10 @@ class SimConfig:
     max_position: float = 1.0
     max_pressure_ratio: float = 10.0
     checkpoint: bool = False
+    pressure_margin: float = 0.9
 
     def __post_init__(self):
-        for name in ("T", "dt", "max_position", "max_pressure_ratio"):
+        for name in ("T", "dt", "max_position", "max_pressure_ratio", "pressure_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
@@ -240,12 +242,13 @@ def _cast(tree, dtype):
 
 
 def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig):
-    """(u, s, ref) at packed state ``y`` (9,): the sampled control law (24), clipped to u_max."""
+    """(u, s, u_over) at packed state ``y`` (9,): the sampled law (24) clipped to u_max, and how
+    far the command exceeded the limit [A]."""
     ref = reference_derivatives(y[6:9], sc.axis, sc.chen)
     u, s = control(y[:5], y[5], ref, sc.plant, g)
-    if cfg.u_max is not None:
-        u = jnp.clip(u, -cfg.u_max, cfg.u_max)
-    return u, s, ref
+    if cfg.u_max is None:
+        return u, s, jnp.zeros_like(u)
+    return jnp.clip(u, -cfg.u_max, cfg.u_max), s, jnp.maximum(jnp.abs(u) - cfg.u_max, 0.0)
 
 
 def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
@@ -292,15 +295,15 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
         k = k + 1
         e = y_new[0] - sc.chen.scale * pick_axis(sc.axis, *y_new[6:9])
-        acc = acc.step(k * dt, e, jnp.abs(y_new[2]) / sc.plant.Ps, diverged)
+        acc = acc.step(k * dt, e, jnp.abs(y_new[2]) / sc.plant.Ps, cfg.pressure_margin, diverged)
         return (y_new, k, u, acc), None
 
     def control_step(carry, _):
         y, k, u_prev, acc = carry
-        u, _, _ = _controller(jnp.stack(y), sc, g, cfg)
+        u, _, u_over = _controller(jnp.stack(y), sc, g, cfg)
         # u is held over the period, so its sums are taken once per sample, weighted.
         at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
-        acc = acc.hold(u, u_prev, at_limit, cfg.control_every)
+        acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
         if cfg.control_every == 1:
             (y, k, u, acc), _ = plant_step((y, k, u, acc), None)
         else:

@@ -24,6 +24,8 @@ METRIC_NAMES = (
     "u_tv",
     "max_x3_over_Ps",
     "frac_u_limit",
+    "u_over_rms",
+    "x3_over_rms",
     "diverged",
 )
 
@@ -39,32 +41,38 @@ class Accumulator:
     tv_u: float
     max_x3: float
     n_limit: float
+    sum_u_over2: float
+    sum_x3_over2: float
     diverged: bool
 
     @staticmethod
     def zeros(dtype) -> "Accumulator":
         z = jnp.zeros((), dtype)
-        return Accumulator(z, z, z, z, z, z, z, jnp.zeros((), bool))
+        return Accumulator(z, z, z, z, z, z, z, z, z, jnp.zeros((), bool))
 
-    def step(self, t, e, x3_ratio, diverged) -> "Accumulator":
-        """Add one plant step: time t [s], error e [m], |x3|/Ps, divergence flag."""
+    def step(self, t, e, x3_ratio, x3_margin, diverged) -> "Accumulator":
+        """Add one plant step: time t [s], error e [m], |x3|/Ps and its allowed bound, divergence."""
         ae = jnp.abs(e)
+        over = jnp.maximum(x3_ratio - x3_margin, 0.0)
         return dataclasses.replace(
             self,
             sum_e2=self.sum_e2 + e * e,
             max_e=jnp.maximum(self.max_e, ae),
             sum_te=self.sum_te + t * ae,
             max_x3=jnp.maximum(self.max_x3, x3_ratio),
+            sum_x3_over2=self.sum_x3_over2 + over * over,
             diverged=diverged,
         )
 
-    def hold(self, u, u_prev, at_limit, n: int) -> "Accumulator":
-        """Add one controller sample: current u [A] held for ``n`` plant steps after u_prev."""
+    def hold(self, u, u_prev, u_over, at_limit, n: int) -> "Accumulator":
+        """Add one controller sample: current u [A] held for ``n`` plant steps after u_prev;
+        ``u_over`` [A] is how far the commanded current went beyond the limit (before clipping)."""
         return dataclasses.replace(
             self,
             sum_u2=self.sum_u2 + n * u * u,
             tv_u=self.tv_u + jnp.abs(u - u_prev),
             n_limit=self.n_limit + n * at_limit.astype(u.dtype),
+            sum_u_over2=self.sum_u_over2 + n * u_over * u_over,
         )
 
     def finish(self, n_steps: int, dt: float) -> "Metrics":
@@ -78,6 +86,8 @@ class Accumulator:
             u_tv=self.tv_u,
             max_x3_over_Ps=self.max_x3,
             frac_u_limit=self.n_limit / n_steps,
+            u_over_rms=jnp.sqrt(self.sum_u_over2 / n_steps),
+            x3_over_rms=jnp.sqrt(self.sum_x3_over2 / n_steps),
             diverged=self.diverged,
         )
 
@@ -95,6 +105,9 @@ class Metrics:
         u_tv: total variation Σ|u_k − u_{k−1}| over controller samples [A] (chattering).
         max_x3_over_Ps: max |x3| / Ps [-].
         frac_u_limit: fraction of plant steps with |u| at the current limit [-].
+        u_over_rms: RMS of how far the commanded current exceeds the limit, max(|u_cmd| − u_max, 0)
+            [A] (0 without a limit): the differentiable measure of asking for too much current.
+        x3_over_rms: RMS of max(|x3|/Ps − pressure_margin, 0) [-]: load pressure near supply.
         diverged: state became non-finite or left the bounds; the state is frozen from then on,
             so every metric stays finite.
     """
@@ -107,6 +120,8 @@ class Metrics:
     u_tv: float
     max_x3_over_Ps: float
     frac_u_limit: float
+    u_over_rms: float
+    x3_over_rms: float
     diverged: bool
 
     def as_dict(self) -> dict:

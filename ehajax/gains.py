@@ -131,7 +131,7 @@ def place(
     k0 = xp.real(-e3)
     k1 = xp.real(e2) - plant.a21
     k2 = xp.real(-e1) - plant.a22
-    if not traced:
+    if not traced and np.ndim(k0) == 0:
         k0, k1, k2 = float(k0), float(k1), float(k2)
     return Gains(k0=k0, k1=k1, k2=k2, k3=k3, k4=k4, phi=phi, switch=switch)
 

@@ -59,7 +59,7 @@ class SimConfig:
             ``control_every``), or 0 to record nothing.
         max_position: |x1| above this [m] marks a scenario diverged.
         max_pressure_ratio: |x3|/Ps above this marks a scenario diverged.
-        pressure_margin: |x3|/Ps above this counts in ``Metrics.x3_over_rms`` (a penalty).
+        pressure_margin: |x3|/Ps above this counts in ``Metrics.x3_over_ms`` (a penalty).
         checkpoint: rematerialise each controller period in reverse mode (``jax.checkpoint``):
             ``grad`` then stores one carry per controller sample instead of every RK4
             intermediate of every plant step, for about one extra forward pass.

@@ -24,8 +24,8 @@ METRIC_NAMES = (
     "u_tv",
     "max_x3_over_Ps",
     "frac_u_limit",
-    "u_over_rms",
-    "x3_over_rms",
+    "u_over_ms",
+    "x3_over_ms",
     "diverged",
 )
 
@@ -86,8 +86,8 @@ class Accumulator:
             u_tv=self.tv_u,
             max_x3_over_Ps=self.max_x3,
             frac_u_limit=self.n_limit / n_steps,
-            u_over_rms=jnp.sqrt(self.sum_u_over2 / n_steps),
-            x3_over_rms=jnp.sqrt(self.sum_x3_over2 / n_steps),
+            u_over_ms=self.sum_u_over2 / n_steps,
+            x3_over_ms=self.sum_x3_over2 / n_steps,
             diverged=self.diverged,
         )
 
@@ -105,9 +105,10 @@ class Metrics:
         u_tv: total variation Σ|u_k − u_{k−1}| over controller samples [A] (chattering).
         max_x3_over_Ps: max |x3| / Ps [-].
         frac_u_limit: fraction of plant steps with |u| at the current limit [-].
-        u_over_rms: RMS of how far the commanded current exceeds the limit, max(|u_cmd| − u_max, 0)
-            [A] (0 without a limit): the differentiable measure of asking for too much current.
-        x3_over_rms: RMS of max(|x3|/Ps − pressure_margin, 0) [-]: load pressure near supply.
+        u_over_ms: mean square of how far the commanded current exceeds the limit,
+            max(|u_cmd| − u_max, 0) [A²] (0 without a limit): asking for too much current.
+        x3_over_ms: mean square of max(|x3|/Ps − pressure_margin, 0) [-]: pressure near supply.
+            Both are mean squares, not RMS, so their gradient is finite where they are 0.
         diverged: state became non-finite or left the bounds; the state is frozen from then on,
             so every metric stays finite.
     """
@@ -120,8 +121,8 @@ class Metrics:
     u_tv: float
     max_x3_over_Ps: float
     frac_u_limit: float
-    u_over_rms: float
-    x3_over_rms: float
+    u_over_ms: float
+    x3_over_ms: float
     diverged: bool
 
     def as_dict(self) -> dict:

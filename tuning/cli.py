@@ -97,6 +97,8 @@ def _parser() -> argparse.ArgumentParser:
     o = s.add_argument_group("output")
     o.add_argument("--json", metavar="OUT", help="write metrics (and gradients) as JSON")
     o.add_argument("--plot", metavar="OUT.png", help="write a tracking figure")
+    o.add_argument("--gains", metavar="gains.json", help="evaluate a gain table row (flags override it)")
+    o.add_argument("--row", type=int, default=None, help="row of --gains (default 0)")
     o.add_argument("--grad", action="store_true",
                    help="also report d(mse)/d(k0..k4, phi) through the smoothed (tanh) loop")
     s.set_defaults(run=_simulate)
@@ -106,6 +108,52 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="results/paper", help="output folder (default results/paper)")
     _add_sim_args(rp)
     rp.set_defaults(run=_reproduce)
+
+    t = sub.add_parser("tune", help="tune gains on training scenarios; validate with the hard sign on held-out ones",
+                       description="Tune k0..k4 (or eigenvalues) over Chen segments x M; writes gains.json/csv, "
+                                   "validation tables and figures to --out.")
+    t.add_argument("--method", choices=("adam", "cem", "cma", "hybrid"), default="hybrid",
+                   help="adam (gradient), cem (population), hybrid = cem then adam (default); cma is not implemented")
+    t.add_argument("--iters", type=int, default=40, help="iterations in total (CEM generations + adam steps)")
+    t.add_argument("--segments", type=int, default=6, help="training Chen segments (each on x, y, z)")
+    t.add_argument("--segment-length", type=float, default=0.5, help="training segment length [s]")
+    t.add_argument("--M-range", type=_floats(2), default=[0.0, 600.0], metavar="LO,HI", help="disturbance range [N]")
+    t.add_argument("--n-M", type=int, default=3, help="training M values per condition")
+    t.add_argument("--schedule", metavar="M=V1,V2,...", help="tune one row per M bucket, e.g. M=0,150,300,450,600")
+    t.add_argument("--objective", choices=("mean", "cvar", "max"), default="mean", help="aggregate over scenarios")
+    t.add_argument("--space", choices=("eigs", "raw"), default="eigs", help="parametrisation (default eigs)")
+    t.add_argument("--complex-pair", action="store_true", help="eigenvalues as a conjugate pair + a real one")
+    t.add_argument("--phi-stages", type=_floats(), default=[1e3, 3e2], metavar="P1,P2,...",
+                   help="boundary layers of the smoothed law, shrunk by stage (default 1e3,3e2)")
+    t.add_argument("--population", type=int, default=48, help="CEM population")
+    t.add_argument("--lr", type=float, default=0.05, help="adam learning rate (log-space)")
+    t.add_argument("--grad-mode", choices=("rev", "fwd"), default="rev",
+                   help="rev = reverse mode with checkpointing (default, measured faster), fwd = jacfwd")
+    t.add_argument("--dt", type=float, default=5e-5, help="training plant step [s] (default 5e-5)")
+    t.add_argument("--heldout-segments", type=int, default=10, help="held-out Chen segments (each on x, y, z)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", default="results/tuned", help="output folder (default results/tuned)")
+    t.add_argument("--config", metavar="F", help="TOML config for plant/friction/reference parameters")
+    t.add_argument("--quiet", action="store_true", help="no progress bars")
+    t.set_defaults(run=_tune)
+
+    e = sub.add_parser("export", help="convert gains.json to csv, toml or a C header",
+                       description="Convert a gain table; writes to --out or stdout.")
+    e.add_argument("table", help="gains.json")
+    e.add_argument("--format", choices=("csv", "toml", "c-header"), required=True)
+    e.add_argument("--out", metavar="F", help="output file (default stdout)")
+    e.set_defaults(run=_export)
+
+    c = sub.add_parser("check-grad", help="autodiff vs central finite differences of the objective, per parameter",
+                       description="Gradient check on a short run of the tuning objective (float64).")
+    c.add_argument("--gains", metavar="gains.json", help="check at a table row (default: the paper design)")
+    c.add_argument("--row", type=int, default=0)
+    c.add_argument("--T", type=float, default=0.05, help="segment length [s] (default 0.05)")
+    c.add_argument("--eps", type=float, default=1e-6,
+                   help="finite-difference step in log-space (default 1e-6: the ZOH loop is rough at larger steps)")
+    c.add_argument("--space", choices=("eigs", "raw"), default="eigs")
+    c.add_argument("--phi", type=float, default=1e3)
+    c.set_defaults(run=_check_grad)
 
     b = sub.add_parser("bench", help="measure forward/gradient speed, baselines and step-size accuracy",
                        description="Benchmark the batched loop; writes bench.json and bench.md (see README).")
@@ -143,10 +191,28 @@ def _eigs_json(ev) -> list:
     return [float(v) if np.isrealobj(ev) else [float(v.real), float(v.imag)] for v in ev]
 
 
+def _table_controller(a, d: dict) -> None:
+    """Put row ``--row`` of ``--gains`` into the controller table (before the flag overrides)."""
+    if a.gains is None:
+        if a.row is not None:
+            raise ValueError("--row needs --gains")
+        return
+    from tuning.table import GAIN_KEYS, load
+
+    rows = load(a.gains)["rows"]
+    i = 0 if a.row is None else a.row
+    if not 0 <= i < len(rows):
+        raise ValueError(f"--row {i} out of range: {a.gains} has {len(rows)} rows")
+    c = d.setdefault("controller", {})
+    c.pop("eigs", None)
+    c.update({k: float(rows[i][k]) for k in GAIN_KEYS} | {"switch": rows[i]["switch"]})
+
+
 def _simulate(a) -> int:
     from tuning.io import atomic_write_json, check_writable
 
     d = _load(a)
+    _table_controller(a, d)
     _controller_overrides(a, d)
     _sim_overrides(a, d)
     for path in (a.json, a.plot):
@@ -205,6 +271,85 @@ def _reproduce(a) -> int:
     from tuning.reproduce import reproduce
 
     reproduce(d, out)
+    return 0
+
+
+def _tune(a) -> int:
+    from pathlib import Path
+
+    d = _load(a)
+    from tuning.tune import TuneSettings, tune
+
+    schedule = None
+    if a.schedule is not None:
+        text = a.schedule.split("=", 1)[1] if a.schedule.startswith("M=") else a.schedule
+        try:
+            schedule = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise ValueError(f"--schedule must look like M=0,150,300, got {a.schedule!r}") from None
+    s = TuneSettings(method=a.method, iters=a.iters, segments=a.segments, segment_length=a.segment_length,
+                     M_range=tuple(a.M_range), n_M=a.n_M, schedule=schedule, objective=a.objective, seed=a.seed,
+                     space=a.space, complex_pair=a.complex_pair, phi_stages=tuple(a.phi_stages),
+                     population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
+                     heldout_segments=a.heldout_segments)
+    import ehajax as eh
+
+    setup = eh.config_from_dict(d)
+    r = tune(s, Path(a.out), plant=setup.plant, friction=setup.friction, chen=setup.chen, progress=not a.quiet)
+    print(f"wrote {a.out}/gains.json, gains.csv, validation.md, figures ({r['wall_s']:.0f} s)")
+    return 0
+
+
+def _export(a) -> int:
+    from tuning.table import export, load
+
+    text = export(load(a.table), a.format)
+    if a.out:
+        from tuning.io import atomic_write_text, check_writable
+
+        atomic_write_text(check_writable(a.out), text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _check_grad(a) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import ehajax as eh
+    from tuning.objective import Objective, scenario_set
+    from tuning.space import Space
+
+    if a.gains:
+        from tuning.table import gains_from_row, load
+
+        rows = load(a.gains)["rows"]
+        if not 0 <= a.row < len(rows):
+            raise ValueError(f"--row {a.row} out of range: {a.gains} has {len(rows)} rows")
+        g0 = gains_from_row(rows[a.row])
+    else:
+        g0 = eh.paper_placed_gains()
+    space = Space(a.space)
+    sc, _ = scenario_set(1, 0, "train", [300.0], dtype=np.float64)
+    cfg = eh.SimConfig(T=a.T, dt=1e-5, control_every=10, friction="smooth", u_max=0.01, dtype="float64")
+    obj = Objective(space, sc, cfg)
+    theta = space.theta(g0)
+    f = jax.jit(lambda th: obj(th, a.phi))
+    ad = np.asarray(jax.jit(jax.grad(lambda th: obj(th, a.phi)))(theta))
+    print(f"objective {float(f(theta)):.6e} at {space.describe(theta)}  (T = {a.T} s, phi = {a.phi:g}, float64)")
+    print(f"{'parameter':>10} {'autodiff':>14} {'central FD':>14} {'rel. error':>10}")
+    worst = 0.0
+    for i, name in enumerate(space.names):
+        e = np.zeros_like(theta)
+        e[i] = a.eps
+        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * a.eps)
+        rel = abs(ad[i] - fd) / max(abs(fd), 1e-12)
+        worst = max(worst, rel)
+        print(f"{'log ' + name:>10} {ad[i]:14.6e} {fd:14.6e} {rel:10.2e}")
+    print(f"worst relative error {worst:.2e}")
     return 0
 
 

@@ -1,0 +1,134 @@
+"""Training/validation scenario sets and the tuning objective.
+
+Per-scenario cost (all terms differentiable through the smoothed law, dimensionless):
+
+    J = mse / (1 mm)²                                   tracking
+      + w_tv · u_tv / (n_samples · u_max)               chattering: mean current jump per sample
+      + w_u  · u_over_ms / u_max²                       commanded current beyond the limit
+      + w_p  · x3_over_ms                               |x3| above pressure_margin·Ps (0.9 Ps)
+
+Aggregates over scenarios: ``mean`` (default), ``cvar`` (mean of the worst α fraction) and
+``max`` (smooth max, τ·log-mean-exp(J/τ) with τ relative to the batch mean).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ehajax as eh
+
+__all__ = ["Weights", "scenario_set", "costs", "aggregate_costs", "Objective", "AGGREGATES"]
+
+AGGREGATES = ("mean", "cvar", "max")
+
+
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Penalty weights of the per-scenario cost (module docstring)."""
+
+    tv: float = 0.01
+    u_over: float = 1.0
+    x3_over: float = 100.0
+
+    def __post_init__(self):
+        for k in ("tv", "u_over", "x3_over"):
+            if not (np.isfinite(getattr(self, k)) and getattr(self, k) >= 0):
+                raise ValueError(f"weight {k} must be finite and >= 0, got {getattr(self, k)!r}")
+
+
+def scenario_set(n_segments: int, seed: int, split: str, M_values, dtype=jnp.float32,
+                 plant: eh.PlantParams = eh.PlantParams(), friction: eh.FrictionParams = eh.FrictionParams(),
+                 chen: eh.ChenParams = eh.ChenParams()) -> tuple[eh.Scenario, dict]:
+    """Every segment on every axis (x, y, z) at every M: n_segments·3·len(M) scenarios.
+
+    Returns the batched scenario and a description (starts, axes, M per scenario) for the log.
+    """
+    M_values = np.atleast_1d(np.asarray(M_values, np.float64))
+    if n_segments < 1 or M_values.size < 1:
+        raise ValueError("need at least one segment and one M value")
+    X = eh.sample_segments(n_segments, seed=seed, split=split, p=chen)
+    seg, ax, m = np.meshgrid(np.arange(n_segments), np.arange(3), np.arange(M_values.size), indexing="ij")
+    seg, ax, m = seg.ravel(), ax.ravel(), m.ravel()
+    fields = {f.name: getattr(plant, f.name) for f in dataclasses.fields(plant)}
+    sc = eh.Scenario(
+        chen0=jnp.asarray(X[seg], dtype), axis=jnp.asarray(ax, jnp.int32),
+        plant=eh.PlantParams(**{**fields, "M": jnp.asarray(M_values[m], dtype)}),
+        friction=friction, chen=chen,
+    )
+    info = {"split": split, "seed": int(seed), "n_segments": int(n_segments), "M_values": M_values.tolist(),
+            "chen0": X.tolist(), "segment": seg.tolist(), "axis": ax.tolist(), "M": M_values[m].tolist()}
+    return sc, info
+
+
+def costs(m: eh.Metrics, cfg: eh.SimConfig, w: Weights):
+    """Per-scenario cost J (module docstring), shape (B,)."""
+    u_max = cfg.u_max if cfg.u_max is not None else 0.01
+    n_samples = cfg.n_steps // cfg.control_every
+    return (
+        m.mse / 1e-6
+        + w.tv * m.u_tv / (n_samples * u_max)
+        + w.u_over * m.u_over_ms / u_max**2
+        + w.x3_over * m.x3_over_ms
+    )
+
+
+def aggregate_costs(J, kind: str = "mean", alpha: float = 0.2, tau: float = 0.1):
+    """Batch objective from per-scenario costs J (B,)."""
+    if kind == "mean":
+        return jnp.mean(J)
+    if kind == "cvar":
+        k = max(1, int(np.ceil(alpha * J.shape[0])))
+        return jnp.mean(jax.lax.top_k(J, k)[0])
+    if kind == "max":
+        t = tau * jax.lax.stop_gradient(jnp.mean(J)) + 1e-12
+        return t * (jax.nn.logsumexp(J / t) - jnp.log(J.shape[0]))
+    raise ValueError(f"objective must be one of {AGGREGATES}, got {kind!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """θ ↦ aggregated cost over a fixed scenario batch (pure; jit it, or use the methods).
+
+    The gains are broadcast to the scenario batch before ``simulate_batch``, so reverse mode
+    keeps per-scenario cotangents and reduces once (not at every step) and a population of θ
+    (shape (P, 5)) runs as one batch of P·B scenarios.
+    """
+
+    space: object
+    scenarios: eh.Scenario
+    config: eh.SimConfig
+    weights: Weights = Weights()
+    kind: str = "mean"
+    switch: str = "tanh"
+
+    def __post_init__(self):
+        if self.kind not in AGGREGATES:
+            raise ValueError(f"objective must be one of {AGGREGATES}, got {self.kind!r}")
+
+    @property
+    def n(self) -> int:
+        return int(self.scenarios.chen0.shape[0])
+
+    def per_scenario(self, theta, phi):
+        """(J (…, B), metrics) for θ of shape (5,) or a population (P, 5)."""
+        theta = jnp.asarray(theta)
+        pop = theta.shape[:-1]
+        P = int(np.prod(pop)) if pop else 1
+        g = self.space.gains(theta.reshape(P, -1), phi, self.switch)
+        g = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.broadcast_to(a, (P,)), self.n), g)
+        sc = jax.tree_util.tree_map(
+            lambda a, ax: a if ax is None else jnp.tile(a, (P,) + (1,) * (jnp.ndim(a) - 1)),
+            self.scenarios, eh.batch_in_axes(self.scenarios), is_leaf=lambda a: a is None)
+        m = eh.simulate_batch(g, sc, self.config).metrics
+        J = costs(m, self.config, self.weights).reshape(pop + (self.n,))
+        return J, jax.tree_util.tree_map(lambda a: a.reshape(pop + (self.n,)), m)
+
+    def __call__(self, theta, phi):
+        J, _ = self.per_scenario(theta, phi)
+        if jnp.ndim(J) == 1:
+            return aggregate_costs(J, self.kind)
+        return jax.vmap(lambda j: aggregate_costs(j, self.kind))(J.reshape(-1, self.n)).reshape(J.shape[:-1])

@@ -1,4 +1,4 @@
-# make run  : create .venv if missing, install, run the main job (reproduce the paper)
+# make run  : create .venv if missing, install, run the main job: reproduce the paper, tune, validate
 # make test : create .venv if missing, install, run the tests
 PYTHON ?= python3
 VENV := .venv
@@ -19,6 +19,7 @@ install: $(STAMP)
 
 run: $(STAMP)
 	$(BIN)/eha reproduce --out results/paper
+	$(BIN)/eha tune --out results/tuned
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -114,8 +114,8 @@ def _parser() -> argparse.ArgumentParser:
                                    "validation tables and figures to --out.")
     t.add_argument("--method", choices=("adam", "cem", "cma", "hybrid"), default="hybrid",
                    help="adam (gradient), cem (population), hybrid = cem then adam (default); cma is not implemented")
-    t.add_argument("--iters", type=int, default=40, help="iterations in total (CEM generations + adam steps)")
-    t.add_argument("--segments", type=int, default=6, help="training Chen segments (each on x, y, z)")
+    t.add_argument("--iters", type=int, default=80, help="iterations in total (CEM generations + adam steps)")
+    t.add_argument("--segments", type=int, default=8, help="training Chen segments (each on x, y, z)")
     t.add_argument("--segment-length", type=float, default=0.5, help="training segment length [s]")
     t.add_argument("--M-range", type=_floats(2), default=[0.0, 600.0], metavar="LO,HI", help="disturbance range [N]")
     t.add_argument("--n-M", type=int, default=3, help="training M values per condition")
@@ -125,7 +125,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--complex-pair", action="store_true", help="eigenvalues as a conjugate pair + a real one")
     t.add_argument("--phi-stages", type=_floats(), default=[1e3, 3e2], metavar="P1,P2,...",
                    help="boundary layers of the smoothed law, shrunk by stage (default 1e3,3e2)")
-    t.add_argument("--population", type=int, default=48, help="CEM population")
+    t.add_argument("--population", type=int, default=64, help="CEM population")
     t.add_argument("--lr", type=float, default=0.05, help="adam learning rate (log-space)")
     t.add_argument("--grad-mode", choices=("rev", "fwd"), default="rev",
                    help="rev = reverse mode with checkpointing (default, measured faster), fwd = jacfwd")

@@ -42,8 +42,8 @@ METHODS = ("adam", "cem", "cma", "hybrid")
 @dataclasses.dataclass(frozen=True)
 class TuneSettings:
     method: str = "hybrid"
-    iters: int = 40
-    segments: int = 6
+    iters: int = 80
+    segments: int = 8
     segment_length: float = 0.5
     M_range: tuple = (0.0, 600.0)
     n_M: int = 3
@@ -54,7 +54,7 @@ class TuneSettings:
     complex_pair: bool = False
     phi_stages: tuple = (1e3, 3e2)
     lr: float = 0.05
-    population: int = 48
+    population: int = 64
     grad_mode: str = "rev"
     dt: float = 5e-5
     control_rate: float = 1e4

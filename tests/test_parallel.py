@@ -1,0 +1,43 @@
+"""Sharding the scenario axis: pad/shard helpers, and 1 device vs 2 forced host devices."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ehajax as eh
+
+SCRIPT = r"""
+import json, sys, jax, jax.numpy as jnp, numpy as np, ehajax as eh
+sc = eh.Scenario(chen0=jnp.asarray(eh.sample_segments(5, seed=2), jnp.float32), axis=jnp.asarray(np.arange(5) % 3),
+                 plant=eh.PlantParams(M=jnp.linspace(0.0, 600.0, 5)))
+padded, n = eh.pad_batch(sc, len(jax.devices()))
+m = eh.simulate_batch(eh.paper_placed_gains(), eh.shard_batch(padded),
+                      eh.SimConfig(T=0.02, control_every=10, friction="hard", u_max=0.01)).metrics
+print(json.dumps({"devices": len(jax.devices()), "rms": np.asarray(m.rms_error)[:n].tolist()}))
+"""
+
+
+def _run(n_dev):
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_one_and_two_host_devices_give_identical_results():
+    a, b = _run(1), _run(2)
+    assert (a["devices"], b["devices"]) == (1, 2)
+    assert a["rms"] == b["rms"]
+
+
+def test_pad_batch_repeats_the_last_scenario():
+    sc = eh.Scenario(chen0=jnp.zeros((3, 3)) + jnp.arange(3.0)[:, None], plant=eh.PlantParams(M=jnp.arange(3.0)))
+    padded, n = eh.pad_batch(sc, 4)
+    assert n == 3 and padded.chen0.shape == (4, 3) and float(padded.plant.M[3]) == 2.0
+    assert float(padded.plant.m) == float(sc.plant.m)  # shared leaves untouched
+    with pytest.raises(ValueError, match="one batch size"):
+        eh.pad_batch(eh.Scenario(chen0=jnp.zeros((3, 3)), plant=eh.PlantParams(M=jnp.zeros(2))), 2)

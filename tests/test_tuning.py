@@ -1,0 +1,208 @@
+"""tuning/: search spaces, objective gradient, optimisers, held-out disjointness (float64)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ehajax as eh
+from tuning.objective import Objective, Weights, aggregate_costs, scenario_set
+from tuning.optimize import adam, cem
+from tuning.space import Space
+from tuning.tune import TuneSettings, _conditions, heldout_M
+
+CFG = eh.SimConfig(T=0.02, dt=1e-5, control_every=10, friction="smooth", u_max=0.01, dtype="float64")
+
+
+def _obj(cfg=CFG, space=Space("eigs"), n=1):
+    sc, _ = scenario_set(n, 0, "train", [300.0], dtype=jnp.float64)
+    return Objective(space, sc, cfg)
+
+
+@pytest.mark.parametrize("space", [Space("eigs"), Space("eigs", complex_pair=True), Space("raw")])
+def test_space_round_trip(space):
+    eigs = np.array([-30 + 10j, -30 - 10j, -5.0]) if space.complex_pair else np.array([-40.0, -20.0, -5.0])
+    g = eh.place(eigs, eh.PlantParams(), k3=200.0, k4=5e7)
+    th = space.theta(g)
+    g2 = space.gains(th, 1e3)
+    for k in ("k0", "k1", "k2", "k3", "k4"):
+        assert float(getattr(g2, k)) == pytest.approx(float(getattr(g, k)), rel=1e-6)
+
+
+def test_eigs_space_is_hurwitz_everywhere():
+    space = Space("eigs", complex_pair=True)
+    rng = np.random.default_rng(0)
+    for th in rng.uniform(space.lower, space.upper, size=(20, 5)):
+        assert eh.is_hurwitz(space.gains(th, 1e3), eh.PlantParams())
+
+
+@pytest.mark.parametrize("mode", ["rev", "fwd"])
+def test_objective_gradient_matches_finite_differences(mode):
+    obj = _obj(dataclasses.replace(CFG, checkpoint=mode == "rev"))
+    th = Space("eigs").theta(eh.place(np.array([-40.0, -30.0, -10.0]), eh.PlantParams(), k3=200.0, k4=5e7))
+    phi = 1e4
+    f = jax.jit(lambda t: obj(t, phi))
+    g = jax.jit(jax.grad(f) if mode == "rev" else jax.jacfwd(f))(th)
+    for i in range(th.size):
+        e = np.zeros_like(th)
+        e[i] = 1e-6
+        fd = (float(f(th + e)) - float(f(th - e))) / 2e-6
+        assert float(g[i]) == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(f(th))))
+
+
+def test_penalties_enter_the_cost():
+    obj = _obj()
+    th = Space("eigs").theta(eh.paper_placed_gains())
+    base = float(obj(th, 1e3))
+    heavy = dataclasses.replace(obj, weights=Weights(tv=10.0))
+    assert float(heavy(th, 1e3)) > base
+
+
+def test_aggregates_order():
+    J = jnp.asarray(np.random.default_rng(1).lognormal(size=50))
+    mean, cvar, smax = (float(aggregate_costs(J, k)) for k in ("mean", "cvar", "max"))
+    assert mean < cvar <= float(J.max()) + 1e-12
+    assert mean <= smax <= float(J.max()) + 1e-12
+    with pytest.raises(ValueError):
+        aggregate_costs(J, "median")
+
+
+def test_population_call_matches_single():
+    obj = _obj()
+    space = obj.space
+    pop = np.stack([space.theta(eh.paper_placed_gains()), space.theta(eh.place(np.array([-50., -60, -70]), eh.PlantParams()))])
+    both = np.asarray(obj(jnp.asarray(pop), 1e3))
+    assert both == pytest.approx([float(obj(pop[0], 1e3)), float(obj(pop[1], 1e3))], rel=1e-10)
+
+
+def test_tiny_adam_run_lowers_the_objective():
+    obj = _obj()
+    th0 = obj.space.theta(eh.paper_placed_gains())
+    th, hist = adam(obj, th0, [1e3], 6, lr=0.1, progress=False)
+    assert float(obj(th, 1e3)) < float(obj(th0, 1e3))
+    assert len(hist) == 6 and all("grad_norm" in h for h in hist)
+
+
+def test_cem_is_deterministic_for_a_seed_and_improves():
+    obj = _obj()
+    th0 = obj.space.theta(eh.paper_placed_gains())
+    a, ha = cem(obj, th0, 1e3, 3, population=8, seed=3, progress=False)
+    b, _ = cem(obj, th0, 1e3, 3, population=8, seed=3, progress=False)
+    c, _ = cem(obj, th0, 1e3, 3, population=8, seed=4, progress=False)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert ha[-1]["objective"] <= float(obj(th0, 1e3)) + 1e-9  # the start is in every population
+
+
+def test_heldout_is_disjoint_from_training():
+    tr, tri = scenario_set(5, 0, "train", [0.0, 300.0, 600.0])
+    ho, hoi = scenario_set(5, 0, "heldout", heldout_M(0.0, 600.0, 4, 0, tri["M_values"]))
+    va, _ = scenario_set(5, 0, "val", [0.0])
+    starts = lambda s: {tuple(np.round(np.asarray(v, np.float64), 9)) for v in np.asarray(s.chen0)}  # noqa: E731
+    assert not starts(tr) & starts(ho) and not starts(tr) & starts(va) and not starts(ho) & starts(va)
+    assert not set(np.round(hoi["M"], 9)) & set(np.round(tri["M"], 9))
+    assert tr.chen0.shape[0] == 5 * 3 * 3 and set(tri["axis"]) == {0, 1, 2}
+
+
+def test_schedule_conditions_cover_buckets():
+    conds = _conditions(TuneSettings(schedule=(0.0, 150.0, 300.0)))
+    assert [c["M"] for c in conds] == [[0.0, 75.0], [75.0, 225.0], [225.0, 300.0]]
+    for c in conds:
+        assert all(c["M"][0] <= m <= c["M"][1] for m in c["train_M"])
+
+
+@pytest.mark.parametrize("kw", [dict(method="bogus"), dict(method="cma"), dict(iters=0), dict(M_range=(5.0, 1.0)),
+                                dict(phi_stages=(0.0,)), dict(segment_length=-1.0)])
+def test_settings_reject_bad_values(kw):
+    with pytest.raises(ValueError):
+        TuneSettings(**kw)
+
+
+# ---- the CLI: tune → gains.json → export / simulate --gains; bad options exit 2 ----
+
+import csv  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import tomllib  # noqa: E402
+
+from tuning.cli import main  # noqa: E402
+from tuning.table import SCHEMA, gains_from_row, load  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune")
+    rc = main(["tune", "--method", "hybrid", "--iters", "4", "--segments", "1", "--segment-length", "0.02",
+               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_tune_writes_table_validation_and_figures(tiny_table):
+    d = load(tiny_table / "gains.json")
+    assert d["schema"] == SCHEMA and len(d["rows"]) == 2
+    for k in ("plant", "friction", "train", "heldout", "u_max", "version", "git_commit", "date"):
+        assert k in d["provenance"]
+    for r in d["rows"]:
+        assert set(r["metrics"]) == {"train", "heldout_hard", "heldout_smooth"}
+        assert r["switch"] == "sign" and len(r["eigenvalues"]) == 3
+    val = json.loads((tiny_table / "validation.json").read_text())
+    for v, r in zip(val, d["rows"]):
+        assert not set(v["heldout_M"]) & set(r["condition"]["train_M"])
+    logs = [json.loads(line) for line in (tiny_table / "tune_log.jsonl").read_text().splitlines()]
+    assert {row["method"] for row in logs} == {"cem", "adam"}
+    for f in ("objective.png", "heldout_hard_vs_smooth.png", "before_after.png", "validation.md", "gains.csv"):
+        assert (tiny_table / f).stat().st_size > 100
+
+
+def test_gains_json_round_trips(tiny_table):
+    d = load(tiny_table / "gains.json")
+    g = gains_from_row(d["rows"][0])
+    assert float(g.k0) == d["rows"][0]["k0"] and g.switch == "sign"
+    again = json.loads(json.dumps(d))
+    assert again == d
+
+
+def test_every_export_format_parses(tiny_table, tmp_path):
+    d = load(tiny_table / "gains.json")
+    paths = {}
+    for fmt, name in (("csv", "g.csv"), ("toml", "g.toml"), ("c-header", "g.h")):
+        paths[fmt] = tmp_path / name
+        assert main(["export", str(tiny_table / "gains.json"), "--format", fmt, "--out", str(paths[fmt])]) == 0
+    rows = list(csv.DictReader(paths["csv"].open()))
+    assert [float(r["k4"]) for r in rows] == [r["k4"] for r in d["rows"]]
+    t = tomllib.loads(paths["toml"].read_text())
+    assert t["schema"] == SCHEMA and [r["k0"] for r in t["rows"]] == [r["k0"] for r in d["rows"]]
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    assert gcc, "a C compiler is needed to check the header"
+    src = tmp_path / "use.c"
+    src.write_text('#include "g.h"\nint main(void) { return (int)eha_gains[0].k0 > 0 ? 0 : 1; }\n')
+    subprocess.run([gcc, "-fsyntax-only", "-Wall", "-Werror", "-I", str(tmp_path), str(src)], check=True)
+
+
+def test_simulate_evaluates_a_table_row(tiny_table, tmp_path):
+    out = tmp_path / "m.json"
+    assert main(["simulate", "--gains", str(tiny_table / "gains.json"), "--row", "1", "--T", "0.02",
+                 "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["gains"]["k4"] == load(tiny_table / "gains.json")["rows"][1]["k4"]
+
+
+@pytest.mark.parametrize("args", [
+    ["tune", "--iters", "0"], ["tune", "--M-range", "5,1"], ["tune", "--method", "cma"], ["tune", "--method", "x"],
+    ["tune", "--schedule", "M=a,b"], ["tune", "--phi-stages", "0"], ["export", "missing.json", "--format", "csv"],
+    ["export", "pyproject.toml", "--format", "csv"], ["simulate", "--row", "1"],
+    ["simulate", "--gains", "missing.json"], ["check-grad", "--gains", "missing.json"],
+])
+def test_bad_options_exit_2(args, capsys, tmp_path):
+    assert main(args + (["--out", str(tmp_path / "o")] if args[0] == "tune" else [])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("eha: error:")
+
+
+def test_out_of_range_row_exits_2(tiny_table, capsys):
+    assert main(["simulate", "--gains", str(tiny_table / "gains.json"), "--row", "5"]) == 2
+    assert "out of range" in capsys.readouterr().err

@@ -22,8 +22,8 @@ from .controller import control
 from .gains import Gains
 from .metrics import Accumulator, Metrics
 from .params import FrictionParams, PlantParams
-from .plant import FRICTION_MODES, simulation_field, simulation_rates
-from .reference import ChenParams, chen_field, chen_rates, pick_axis, reference_derivatives
+from .plant import FRICTION_MODES, simulation_rates
+from .reference import ChenParams, chen_rates, pick_axis, reference_derivatives
 
 __all__ = [
     "SimConfig",
@@ -189,25 +189,11 @@ class Result:
     trajectory: Trajectory | None = None
 
 
-def closed_loop_field(y, u, sc: Scenario, mode: str):
-    """ẏ of the packed state ``y`` (…, 9) under held current u: plant (27), z0' = x1 − r (17), Chen (28)."""
-    x, X = y[..., :5], y[..., 6:9]
-    r = sc.chen.scale * pick_axis(sc.axis, X[..., 0], X[..., 1], X[..., 2])
-    return jnp.concatenate(
-        [
-            simulation_field(x, u, sc.plant, sc.friction, mode),
-            (x[..., 0] - r)[..., None],
-            chen_field(X, sc.chen),
-        ],
-        -1,
-    )
-
-
 # The scan carries the state as a tuple of 9 scalars, not one (9,) vector: under ``vmap`` that
 # is 9 arrays of shape (B,) (struct of arrays), so every state is a contiguous vector and XLA
 # fuses the RK4 stages into vectorised loops.  A (B, 9) carry makes every state a strided
-# column and ran 2-4x slower (eha bench).  The fields stay plain array functions; the
-# stack/unstack around them is simplified away by XLA.
+# column and ran 2-4x slower (eha bench).  So the loop calls the per-state ``*_rates`` forms
+# of the fields; the array forms (``simulation_field``, ``closed_loop_field``) wrap them.
 def _unstack(a):
     return tuple(a[..., i] for i in range(a.shape[-1]))
 
@@ -216,15 +202,24 @@ def _axpy(y, h, k):
     return tuple(a + h * b for a, b in zip(y, k))
 
 
+def _tracking_error(y, sc: Scenario):
+    """e = x1 − r [m] of the tuple state ``y`` (r from the Chen state y[6:9])."""
+    return y[0] - sc.chen.scale * pick_axis(sc.axis, *y[6:9])
+
+
 def _rates(y, u, sc: Scenario, mode: str):
-    """:func:`closed_loop_field` on the tuple state ``y``: a tuple of the 9 rates."""
-    x1, X = y[0], y[6:9]
-    r = sc.chen.scale * pick_axis(sc.axis, *X)
-    return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode), x1 - r, *chen_rates(*X, sc.chen))
+    """The 9 rates of the tuple state ``y``: plant (27), z0' = x1 − r (17), Chen (28)."""
+    return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode), _tracking_error(y, sc),
+            *chen_rates(*y[6:9], sc.chen))
+
+
+def closed_loop_field(y, u, sc: Scenario, mode: str):
+    """ẏ of the packed state ``y`` (…, 9) under held current u: plant (27), z0' = x1 − r (17), Chen (28)."""
+    return jnp.stack(_rates(_unstack(y), u, sc, mode), -1)
 
 
 def _rk4(y, u, sc, mode, dt):
-    """One classical RK4 step of :func:`closed_loop_field` on the tuple state ``y``."""
+    """One classical RK4 step of :func:`_rates` (the closed-loop field) on the tuple state ``y``."""
     f = lambda y: _rates(y, u, sc, mode)  # noqa: E731
     k1 = f(y)
     k2 = f(_axpy(y, 0.5 * dt, k1))
@@ -294,8 +289,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         diverged = acc.diverged | ~ok
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
         k = k + 1
-        e = y_new[0] - sc.chen.scale * pick_axis(sc.axis, *y_new[6:9])
-        acc = acc.step(k * dt, e, jnp.abs(y_new[2]) / sc.plant.Ps, cfg.pressure_margin, diverged)
+        acc = acc.step(k * dt, _tracking_error(y_new, sc), jnp.abs(y_new[2]) / sc.plant.Ps, cfg.pressure_margin, diverged)
         return (y_new, k, u, acc), None
 
     def control_step(carry, _):

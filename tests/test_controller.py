@@ -25,7 +25,7 @@ G = Gains(k0=837.0, k1=827.9, k2=46.1, k3=100.0, k4=9.6e7)
 
 def _augmented(w, u, p, axis):
     """w = (x1..x4, z0, X1..X3) under the design model, integral block and Chen flow."""
-    x, z0, X = w[:4], w[4], w[5:]
+    x, X = w[:4], w[5:]  # w[4] = z0 does not enter its own rate
     r = reference_derivatives(X, axis)[0]
     return jnp.concatenate([design_field(x, u, p, FrictionParams(), "off"), (x[0] - r)[None], chen_field(X)])
 

@@ -16,6 +16,10 @@ import numpy as np
 
 import ehajax as eh
 
+from .objective import Objective
+from .optimize import grad_fn
+from .space import Space
+
 __all__ = ["run_bench", "markdown"]
 
 DT = 1e-5
@@ -89,61 +93,50 @@ def forward_table(quick: bool, progress) -> list[dict]:
     return rows
 
 
-def _objective(g, sc, cfg):
-    """Mean MSE over the batch [mm²]; the gains are broadcast to the batch first, so reverse
-    mode accumulates per-scenario cotangents and reduces once at the end (not every step)."""
-    B = sc.chen0.shape[0]
-    g = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,)), g)
-    return 1e6 * jnp.mean(eh.simulate_batch(g, sc, cfg).metrics.mse)
-
-
-def _theta(g):
-    leaves, tdef = jax.tree_util.tree_flatten(g)
-    return jnp.stack([jnp.asarray(v, jnp.float32) for v in leaves]), tdef
-
-
-def _grad_fns(tdef):
-    def as_fn(f):
-        return lambda th, sc, cfg: f(jax.tree_util.tree_unflatten(tdef, list(th)), sc, cfg)
-
-    obj = as_fn(_objective)
-    return {
-        "forward": jax.jit(obj, static_argnums=2),
-        "reverse": jax.jit(jax.grad(obj), static_argnums=2),
-        "checkpoint": jax.jit(jax.grad(obj), static_argnums=2),  # with SimConfig.checkpoint
-        "jacfwd": jax.jit(jax.jacfwd(obj), static_argnums=2),
-    }
+def _tuning_objective(cfg):
+    """``eha tune``'s objective (eigenvalue space, penalised cost, mean) with the scenarios as an
+    argument, so a sharded batch stays sharded inside the compiled program."""
+    return lambda theta, phi, sc: Objective(Space("eigs"), sc, cfg)(theta, phi)
 
 
 def gradient_table(quick: bool, progress, B: int = 256) -> dict:
-    """Gradient of the batch objective (tanh law, smooth friction) in three modes vs forward.
+    """Gradient of the tuning objective (tanh law, smooth friction) in three modes vs forward.
 
-    Times use a short run; peak memory is XLA's buffer assignment for the full 1e5 steps × B
-    (arguments + outputs + temporaries, compiled for one device so it is the whole footprint).
+    The modes are the ones ``eha tune`` calls (:func:`tuning.optimize.grad_fn`), w.r.t. its 5
+    parameters.  Times use a short run; peak memory is XLA's buffer assignment for the full
+    1e5 steps × B (arguments + outputs + temporaries, compiled for one device so it is the
+    whole footprint).
     """
-    th, tdef = _theta(_placed("tanh"))
-    fns = _grad_fns(tdef)
+    th = jnp.asarray(Space("eigs").theta(_placed("tanh")), jnp.float32)
+    phi = 1e3
+    modes = {
+        "forward": (False, lambda cfg: jax.jit(_tuning_objective(cfg))),
+        "reverse": (False, lambda cfg: grad_fn(_tuning_objective(cfg), "rev")),
+        "checkpoint": (True, lambda cfg: grad_fn(_tuning_objective(cfg), "rev")),
+        "jacfwd": (False, lambda cfg: grad_fn(_tuning_objective(cfg), "fwd")),
+    }
     T = 0.02 if quick else 0.1
     base = eh.SimConfig(T=T, dt=DT, control_every=10, friction="smooth", u_max=0.01)
     sc, _ = _spread(_scenarios(B, jnp.float32))
     sc1 = _scenarios(B, jnp.float32)
     out, grads = {}, {}
-    for mode, fn in fns.items():
-        cfg = dataclasses.replace(base, checkpoint=mode == "checkpoint")
-        compiled = fn.lower(th, sc, cfg).compile()
-        t = _best(lambda: compiled(th, sc), 3)
-        grads[mode] = np.asarray(compiled(th, sc))
+    for mode, (checkpoint, make) in modes.items():
+        cfg = dataclasses.replace(base, checkpoint=checkpoint)
+        compiled = make(cfg).lower(th, phi, sc).compile()
+        t = _best(lambda: compiled(th, phi, sc), 3)
+        if mode != "forward":
+            grads[mode] = np.asarray(compiled(th, phi, sc)[1])
         full = dataclasses.replace(cfg, T=1.0)
-        ma = fn.lower(th, sc1, full).compile().memory_analysis()
+        ma = make(full).lower(th, phi, sc1).compile().memory_analysis()
         mem = (ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) / 2**30
         out[mode] = {"run_s": t, "peak_mem_gib_1e5x256": mem}
-        progress(f"gradient {mode}: {t:.3f} s, {mem:.3f} GiB at 1e5 steps x {B}")
+        progress(f"gradient {mode}: {t:.3f} s, {mem:.3g} GiB at 1e5 steps x {B}")
     for mode in out:
         out[mode]["over_forward"] = out[mode]["run_s"] / out["forward"]["run_s"]
         if mode != "forward":
             ref = grads["jacfwd"]
             out[mode]["max_rel_diff_vs_jacfwd"] = float(np.max(np.abs(grads[mode] - ref) / (np.abs(ref) + 1e-30)))
-    return {"batch": B, "steps": base.n_steps, "modes": out}
+    return {"batch": B, "steps": base.n_steps, "parameters": list(Space("eigs").names), "modes": out}
 
 
 def baselines(quick: bool, progress) -> dict:
@@ -262,8 +255,8 @@ def markdown(r: dict) -> str:
         lines.append(f"| {f['dtype']} | {f['batch']} | {f['steps']} | {f['ns_per_traj_step']:.2f} | "
                      f"{f['traj_s_per_s']:.1f} | {f['compile_s']:.2f} |")
     g = r["gradient"]
-    lines += ["", f"## Gradient of the batch objective ({g['batch']} trajectories, {g['steps']} steps; "
-              "memory for 1e5 steps)", "", "| mode | time / forward | peak memory GiB | max rel. diff vs jacfwd |",
+    lines += ["", f"## Gradient of the tuning objective w.r.t. {', '.join(g['parameters'])} (log space; "
+              f"{g['batch']} trajectories, {g['steps']} steps; memory for 1e5 steps)", "", "| mode | time / forward | peak memory GiB | max rel. diff vs jacfwd |",
               "|---|---|---|---|"]
     for m, v in g["modes"].items():
         lines.append(f"| {m} | {v['over_forward']:.2f} | {v['peak_mem_gib_1e5x256']:.4g} | "

@@ -20,14 +20,16 @@ GRAD_MODES = ("fwd", "rev")
 
 
 def grad_fn(objective, mode: str = "fwd"):
-    """Jitted (value, gradient) of ``objective(θ, φ)`` w.r.t. θ.
+    """Jitted (value, gradient) of ``objective(θ, *args)`` w.r.t. θ.
 
     ``fwd``: ``jax.jacfwd`` (5 parameters → 5 tangents carried with the forward run, no stored
-    trajectory).  ``rev``: ``jax.value_and_grad`` (use with ``SimConfig(checkpoint=True)``).
+    trajectory); the value comes out of the same run as an auxiliary output, not a second
+    forward pass.  ``rev``: ``jax.value_and_grad`` (use with ``SimConfig(checkpoint=True)``).
     """
     if mode == "fwd":
-        def vg(theta, phi):
-            return objective(theta, phi), jax.jacfwd(objective)(theta, phi)
+        def vg(theta, *args):
+            jac, val = jax.jacfwd(lambda t: (objective(t, *args),) * 2, has_aux=True)(theta)
+            return val, jac
     elif mode == "rev":
         vg = jax.value_and_grad(objective)
     else:

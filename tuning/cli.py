@@ -180,32 +180,18 @@ def _controller_overrides(a, d: dict) -> None:
     _copy_given(a, ref, ("axis", "chen_start"))
 
 
-def _gains_dict(g) -> dict:
-    return {k: float(getattr(g, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")} | {"switch": g.switch}
-
-
-def _eigs_json(ev) -> list:
-    import numpy as np
-
-    ev = np.asarray(ev)
-    return [float(v) if np.isrealobj(ev) else [float(v.real), float(v.imag)] for v in ev]
-
-
 def _table_controller(a, d: dict) -> None:
     """Put row ``--row`` of ``--gains`` into the controller table (before the flag overrides)."""
     if a.gains is None:
         if a.row is not None:
             raise ValueError("--row needs --gains")
         return
-    from tuning.table import GAIN_KEYS, load
+    from tuning.table import GAIN_KEYS, load_row
 
-    rows = load(a.gains)["rows"]
-    i = 0 if a.row is None else a.row
-    if not 0 <= i < len(rows):
-        raise ValueError(f"--row {i} out of range: {a.gains} has {len(rows)} rows")
+    row = load_row(a.gains, 0 if a.row is None else a.row)
     c = d.setdefault("controller", {})
     c.pop("eigs", None)
-    c.update({k: float(rows[i][k]) for k in GAIN_KEYS} | {"switch": rows[i]["switch"]})
+    c.update({k: float(row[k]) for k in GAIN_KEYS} | {"switch": row["switch"]})
 
 
 def _simulate(a) -> int:
@@ -226,6 +212,7 @@ def _simulate(a) -> int:
     import jax.numpy as jnp
 
     import ehajax as eh
+    from tuning.table import eigs_json, gains_json
 
     setup = eh.config_from_dict(d)
     sim = setup.sim
@@ -235,8 +222,8 @@ def _simulate(a) -> int:
                      friction=setup.friction, chen=setup.chen)
     res = eh.simulate(setup.gains, sc, sim)
     out = res.metrics.as_dict()
-    out["gains"] = _gains_dict(setup.gains)
-    out["eigenvalues"] = _eigs_json(eh.eigenvalues(setup.gains, setup.plant))
+    out["gains"] = gains_json(setup.gains)
+    out["eigenvalues"] = eigs_json(eh.eigenvalues(setup.gains, setup.plant))
     out["settings"] = {"axis": "xyz"[setup.axis], "chen_start": list(setup.chen_start), "M": float(setup.plant.M),
                        **{k: getattr(sim, k) for k in ("T", "dt", "control_every", "friction", "u_max", "dtype")}}
     if a.grad:
@@ -324,12 +311,9 @@ def _check_grad(a) -> int:
     from tuning.space import Space
 
     if a.gains:
-        from tuning.table import gains_from_row, load
+        from tuning.table import gains_from_row, load_row
 
-        rows = load(a.gains)["rows"]
-        if not 0 <= a.row < len(rows):
-            raise ValueError(f"--row {a.row} out of range: {a.gains} has {len(rows)} rows")
-        g0 = gains_from_row(rows[a.row])
+        g0 = gains_from_row(load_row(a.gains, a.row))
     else:
         g0 = eh.paper_placed_gains()
     space = Space(a.space)

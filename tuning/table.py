@@ -17,22 +17,28 @@ import numpy as np
 
 import ehajax as eh
 
-__all__ = ["SCHEMA", "GAIN_KEYS", "row_from_gains", "gains_from_row", "load", "dumps_json", "to_csv", "to_toml",
-           "to_c_header", "export", "FORMATS"]
+__all__ = ["SCHEMA", "GAIN_KEYS", "eigs_json", "gains_json", "row_from_gains", "gains_from_row", "load", "load_row",
+           "dumps_json", "to_csv", "to_toml", "to_c_header", "export", "FORMATS"]
 
 SCHEMA = "ehajax.gains/1"
 GAIN_KEYS = ("k0", "k1", "k2", "k3", "k4", "phi")
 FORMATS = ("csv", "toml", "c-header")
 
 
-def _eigs(g: eh.Gains, plant) -> list:
-    ev = np.asarray(eh.eigenvalues(g, plant))
+def eigs_json(ev) -> list:
+    """Eigenvalues as JSON: floats, or [re, im] pairs when any is complex."""
+    ev = np.asarray(ev)
     return [float(v) if np.isrealobj(ev) else [float(v.real), float(v.imag)] for v in ev]
 
 
+def gains_json(g: eh.Gains) -> dict:
+    """k0..k4, phi and switch of ``g`` as plain JSON values."""
+    return {**{k: float(getattr(g, k)) for k in GAIN_KEYS}, "switch": g.switch}
+
+
 def row_from_gains(g: eh.Gains, condition: dict, metrics: dict, plant=eh.PlantParams(), **extra) -> dict:
-    return {**{k: float(getattr(g, k)) for k in GAIN_KEYS}, "switch": g.switch, "eigenvalues": _eigs(g, plant),
-            "condition": condition, "metrics": metrics, **extra}
+    return {**gains_json(g), "eigenvalues": eigs_json(eh.eigenvalues(g, plant)), "condition": condition,
+            "metrics": metrics, **extra}
 
 
 def gains_from_row(row: dict, switch: str | None = None) -> eh.Gains:
@@ -54,9 +60,17 @@ def load(path) -> dict:
         raise ValueError(f"{path}: not a gain table (schema must be {SCHEMA!r})")
     if not isinstance(d.get("rows"), list) or not d["rows"]:
         raise ValueError(f"{path}: no rows")
-    for i, r in enumerate(d["rows"]):
+    for r in d["rows"]:
         gains_from_row(r)  # validates
     return d
+
+
+def load_row(path, i: int) -> dict:
+    """Row ``i`` of the gain table at ``path`` (``ValueError`` if the file or index is bad)."""
+    rows = load(path)["rows"]
+    if not 0 <= i < len(rows):
+        raise ValueError(f"row {i} out of range: {path} has {len(rows)} rows")
+    return rows[i]
 
 
 def dumps_json(provenance: dict, rows: list) -> str:

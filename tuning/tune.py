@@ -28,7 +28,7 @@ import numpy as np
 import ehajax as eh
 
 from .io import atomic_write_json, atomic_write_text
-from .objective import Objective, Weights, scenario_set
+from .objective import Objective, Weights, aggregate_costs, costs, scenario_set
 from .optimize import adam, cem
 from .space import Space
 from .table import dumps_json, row_from_gains, to_csv
@@ -101,17 +101,17 @@ def heldout_M(lo: float, hi: float, n: int, seed: int, avoid) -> np.ndarray:
 
 
 def _summary(m, T: float) -> dict:
-    rms = np.asarray(m.rms_error, np.float64)
-    div = np.asarray(m.diverged, bool)
-    ok = rms[~div]
-    tv = np.asarray(m.u_tv, np.float64)[~div]
-    q = (lambda f: float(f(ok))) if ok.size else (lambda f: None)
+    """The row/validation summary, from :func:`ehajax.aggregate` (diverged scenarios excluded)."""
+    a = eh.aggregate(m)
+
+    def stat(k, s, scale=1.0):
+        return None if a[k] is None else a[k][s] / scale
+
     return {
-        "n": int(rms.size), "n_diverged": int(div.sum()),
-        "rms_mean": q(np.mean), "rms_p95": q(lambda v: np.percentile(v, 95)), "rms_max": q(np.max),
-        "u_tv_per_s_mean": float(tv.mean() / T) if tv.size else None,
-        "frac_u_limit_mean": float(np.asarray(m.frac_u_limit)[~div].mean()) if ok.size else None,
-        "max_x3_over_Ps": float(np.asarray(m.max_x3_over_Ps)[~div].max()) if ok.size else None,
+        "n": a["n"], "n_diverged": a["n_diverged"],
+        "rms_mean": stat("rms_error", "mean"), "rms_p95": stat("rms_error", "p95"), "rms_max": stat("rms_error", "max"),
+        "u_tv_per_s_mean": stat("u_tv", "mean", T), "frac_u_limit_mean": stat("frac_u_limit", "mean"),
+        "max_x3_over_Ps": stat("max_x3_over_Ps", "max"),
     }
 
 
@@ -149,6 +149,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     every = eh.SimConfig.control_every_for(s.control_rate, s.dt)
     train_cfg = eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction="smooth", u_max=s.u_max,
                              checkpoint=s.grad_mode == "rev")
+    eval_cfg = dataclasses.replace(train_cfg, checkpoint=False)  # training setting, no gradient
     hard_cfg = dataclasses.replace(validation_config(s.heldout_T), u_max=s.u_max)
     log_path = out / "tune_log.jsonl"
     log_f = open(log_path, "w")
@@ -170,7 +171,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         held, held_info = scenario_set(s.heldout_segments, s.seed, "heldout", ho_M, plant=plant, friction=friction,
                                        chen=chen)
         obj = Objective(space, train, train_cfg, s.weights, s.objective)
-        val_obj = Objective(space, val, dataclasses.replace(train_cfg, checkpoint=False), s.weights, s.objective)
+        val_obj = Objective(space, val, eval_cfg, s.weights, s.objective)
         val_fn = jax.jit(val_obj.__call__)
         say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {obj.n} training scenarios ({s.segments} segments x 3 axes x "
             f"{len(cond['train_M'])} M), {len(held_info['M'])} held-out, method {s.method}")
@@ -201,11 +202,12 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         for name, g in contenders.items():
             m = eh.simulate_batch(g, held, hard_cfg).metrics
             res[name] = (m, _summary(m, s.heldout_T))
-        m_train = eh.simulate_batch(g_smooth, train, dataclasses.replace(train_cfg, checkpoint=False)).metrics
-        metrics = {"train": {**_summary(m_train, s.segment_length), "objective": float(obj(theta, phi))},
+        m_train = eh.simulate_batch(g_smooth, train, eval_cfg).metrics
+        J_train = aggregate_costs(costs(m_train, eval_cfg, s.weights), s.objective)
+        metrics = {"train": {**_summary(m_train, s.segment_length), "objective": float(J_train)},
                    "heldout_hard": res["tuned (sign)"][1], "heldout_smooth": res["tuned (tanh)"][1]}
-        rows.append(row_from_gains(g_hard, {k: cond[k] for k in cond if k != "train_M"} | {"train_M": cond["train_M"]},
-                                   metrics, plant, theta=np.asarray(theta).tolist(), space=space.kind))
+        rows.append(row_from_gains(g_hard, dict(cond), metrics, plant, theta=np.asarray(theta).tolist(),
+                                   space=space.kind))
         validation.append({"condition": ci, "M": cond["M"], "heldout_M": ho_M.tolist(),
                            "results": {k: v[1] for k, v in res.items()},
                            "per_scenario_rms": {k: np.asarray(v[0].rms_error).tolist() for k, v in res.items()},
@@ -230,14 +232,14 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "jax": jax.__version__, "wall_s": time.perf_counter() - t_start,
     }
-    table = json.loads(dumps_json(provenance, rows))
-    atomic_write_text(out / "gains.json", dumps_json(provenance, rows))
+    text = dumps_json(provenance, rows)
+    table = json.loads(text)
+    atomic_write_text(out / "gains.json", text)
     atomic_write_text(out / "gains.csv", to_csv(table))
     atomic_write_json(out / "validation.json", validation)
     atomic_write_text(out / "validation.md", _validation_md(validation))
     _figures(out, history_all, validation, runs, hard_cfg)
-    provenance["wall_s"] = time.perf_counter() - t_start
-    return {"table": table, "validation": validation, "wall_s": provenance["wall_s"]}
+    return {"table": table, "validation": validation, "wall_s": time.perf_counter() - t_start}
 
 
 def _validation_md(validation) -> str:

@@ -206,3 +206,37 @@ def test_bad_options_exit_2(args, capsys, tmp_path):
 def test_out_of_range_row_exits_2(tiny_table, capsys):
     assert main(["simulate", "--gains", str(tiny_table / "gains.json"), "--row", "5"]) == 2
     assert "out of range" in capsys.readouterr().err
+
+
+class _Bowl:
+    """A quadratic stand-in objective: adam's bookkeeping without a simulation."""
+
+    space = Space("eigs")
+    centre = jnp.log(jnp.array([50.0, 60.0, 70.0, 200.0, 1e8]))
+
+    def __call__(self, theta, phi):
+        return jnp.sum((theta - self.centre) ** 2)
+
+
+def test_adam_early_stop_keeps_the_best_validated_theta():
+    th0 = np.log([30.0, 31.0, 1.0, 100.0, 9.6e7])
+    seen = []
+
+    def worse_after_first(theta, phi):
+        seen.append(np.asarray(theta))
+        return float(len(seen))  # the first check is the best; every later one is worse
+
+    th, hist = adam(_Bowl(), th0, [1e3], 50, lr=0.1, validate=worse_after_first, val_every=1, patience=3,
+                    progress=False)
+    assert hist[-1]["stopped"].startswith("early stop")
+    assert len(seen) == 4  # the best, then `patience` checks without improvement
+    assert np.allclose(th, seen[0])
+
+
+def test_adam_runs_on_while_validation_improves():
+    th0 = np.log([30.0, 31.0, 1.0, 100.0, 9.6e7])
+    vals = iter(np.linspace(10.0, 1.0, 20))
+    th, hist = adam(_Bowl(), th0, [1e3], 20, lr=0.1, validate=lambda t, p: float(next(vals)), val_every=1,
+                    progress=False)
+    assert not any("stopped" in h for h in hist) and len(hist) == 20
+    assert float(_Bowl()(jnp.asarray(th), 1e3)) < float(_Bowl()(jnp.asarray(th0), 1e3))

@@ -59,7 +59,6 @@ def adam(objective, theta0, phi_stages, iters: int, lr: float = 0.05, clip: floa
     per_stage = max(1, iters // len(phi_stages))
     it = it0
     bar = tqdm(total=per_stage * len(phi_stages), desc="adam", disable=not progress, leave=False)
-    best_theta, best_val = theta, np.inf
     for stage, phi in enumerate(phi_stages):
         state = opt.init(theta)
         best_theta, best_val, bad = theta, np.inf, 0  # best is re-judged at each φ
@@ -78,7 +77,8 @@ def adam(objective, theta0, phi_stages, iters: int, lr: float = 0.05, clip: floa
             if validate is not None and (k % val_every == 0 or k == per_stage - 1):
                 v = float(validate(theta, phi))
                 row["validation"] = v
-                if v < best_val - 1e-9 * abs(best_val):
+                # (the first finite check always improves on inf: inf − 1e-9·inf would be NaN)
+                if v < best_val and (not np.isfinite(best_val) or v < best_val - 1e-9 * abs(best_val)):
                     best_theta, best_val, bad = theta, v, 0
                 else:
                     bad += 1

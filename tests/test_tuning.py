@@ -129,7 +129,7 @@ import subprocess  # noqa: E402
 import tomllib  # noqa: E402
 
 from tuning.cli import main  # noqa: E402
-from tuning.table import SCHEMA, gains_from_row, load  # noqa: E402
+from tuning.table import SCHEMA, dumps_json, gains_from_row, load, row_from_gains  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -159,11 +159,12 @@ def test_tune_writes_table_validation_and_figures(tiny_table):
 
 
 def test_gains_json_round_trips(tiny_table):
+    text = (tiny_table / "gains.json").read_text()
     d = load(tiny_table / "gains.json")
-    g = gains_from_row(d["rows"][0])
-    assert float(g.k0) == d["rows"][0]["k0"] and g.switch == "sign"
-    again = json.loads(json.dumps(d))
-    assert again == d
+    assert dumps_json(d["provenance"], d["rows"]) == text  # rewriting the loaded table changes nothing
+    for r in d["rows"]:
+        rebuilt = row_from_gains(gains_from_row(r), r["condition"], r["metrics"], theta=r["theta"], space=r["space"])
+        assert rebuilt == r  # gains → row → gains loses no digit, eigenvalues recomputed equal
 
 
 def test_every_export_format_parses(tiny_table, tmp_path):

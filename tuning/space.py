@@ -92,7 +92,7 @@ class Space:
             ks = [float(gains.k0), float(gains.k1), float(gains.k2)]
             if min(ks) <= 0:
                 raise ValueError(f"raw log-space parametrisation needs k0, k1, k2 > 0, got {ks}")
-            return np.log(ks + [float(gains.k3), float(gains.k4)])
+            return np.array(list(np.log(ks)) + k34)
         ev = np.asarray(eh.eigenvalues(gains, self.plant))
         if not np.all(np.real(ev) < 0):
             raise ValueError(f"gains are not Hurwitz (eigenvalues {ev}); cannot start the eigenvalue search there")

@@ -127,8 +127,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="boundary layers of the smoothed law, shrunk by stage (default 1e3,3e2)")
     t.add_argument("--population", type=int, default=64, help="CEM population")
     t.add_argument("--lr", type=float, default=0.05, help="adam learning rate (log-space)")
-    t.add_argument("--grad-mode", choices=("rev", "fwd"), default="rev",
-                   help="rev = reverse mode with checkpointing (default, measured faster), fwd = jacfwd")
+    t.add_argument("--grad-mode", choices=("fwd", "rev"), default="fwd",
+                   help="fwd = jacfwd (default, measured faster on the training problem), "
+                        "rev = reverse mode with checkpointing")
     t.add_argument("--dt", type=float, default=5e-5, help="training plant step [s] (default 5e-5)")
     t.add_argument("--heldout-segments", type=int, default=10, help="held-out Chen segments (each on x, y, z)")
     t.add_argument("--seed", type=int, default=0)

@@ -54,7 +54,7 @@ class TuneSettings:
     phi_stages: tuple = (1e3, 3e2)
     lr: float = 0.05
     population: int = 64
-    grad_mode: str = "rev"
+    grad_mode: str = "fwd"
     dt: float = 5e-5
     control_rate: float = 1e4
     u_max: float = 0.01

@@ -7,6 +7,7 @@ Data path: parameters → reference → plant → controller → closed loop →
 
 from .config import PRECISIONS, Setup, config_from_dict, load_config
 from .controller import b4_bar, block_states, control, d3_bar, f3_bar, switch
+from .disturbance import Disturbance
 from .gains import (
     PAPER_EIGS,
     SWITCHES,
@@ -33,6 +34,7 @@ from .loop import (
 from .metrics import METRIC_NAMES, Metrics, aggregate
 from .parallel import BATCH_AXIS, batch_mesh, pad_batch, shard_batch
 from .params import FrictionParams, PlantParams
+from .sensor import MeasurementNoise
 from .plant import (
     FRICTION_MODES,
     design_field,

@@ -19,9 +19,11 @@ import numpy as np
 
 from ._tree import pytree_dataclass, require
 from .controller import control
+from .disturbance import Disturbance
 from .gains import Gains
 from .metrics import Accumulator, Metrics
 from .params import FrictionParams, PlantParams
+from .sensor import MeasurementNoise
 from .plant import FRICTION_MODES, simulation_rates
 from .reference import ChenParams, chen_rates, pick_axis, reference_derivatives
 
@@ -63,6 +65,11 @@ class SimConfig:
         checkpoint: rematerialise each controller period in reverse mode (``jax.checkpoint``):
             ``grad`` then stores one carry per controller sample instead of every RK4
             intermediate of every plant step, for about one extra forward pass.
+        delay: computation delay in controller samples: the command computed from the
+            measurement at sample j is applied from sample j + delay (0 = at once, the
+            paper's continuous law sampled; 1 = a real controller that measures, computes,
+            and writes its output at the next tick).  The first ``delay`` periods apply the
+            command computed at t = 0.
     """
 
     T: float = 1.0
@@ -76,6 +83,7 @@ class SimConfig:
     max_pressure_ratio: float = 10.0
     checkpoint: bool = False
     pressure_margin: float = 0.9
+    delay: int = 0
 
     def __post_init__(self):
         for name in ("T", "dt", "max_position", "max_pressure_ratio", "pressure_margin"):
@@ -84,6 +92,8 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
         if not (isinstance(self.control_every, int) and self.control_every >= 1):
             raise ValueError(f"SimConfig.control_every must be an int >= 1, got {self.control_every!r}")
+        if not (isinstance(self.delay, int) and self.delay >= 0):
+            raise ValueError(f"SimConfig.delay must be an int >= 0 (controller samples), got {self.delay!r}")
         if self.friction not in FRICTION_MODES:
             raise ValueError(f"SimConfig.friction must be one of {FRICTION_MODES}, got {self.friction!r}")
         if self.u_max is not None and not (np.isfinite(self.u_max) and self.u_max > 0):
@@ -149,6 +159,11 @@ class Scenario:
         chen: Chen parameters and amplitude scale.
         x0: initial plant state, shape (5,), or ``None`` for (r(0), ṙ(0), 0, 0, 0).
         z0: initial integral state [m·s].
+        model: the controller's model of the plant (a21, a22, b̄2, α, β, γ, Ps, Ka, τ in
+            (16)–(24)), or ``None`` for the plant itself.  A robustness study perturbs
+            ``plant`` and keeps ``model`` nominal.
+        disturbance: time-varying disturbance on top of ``plant.M``, or ``None``.
+        noise: measurement noise on x1..x4 as the controller reads them, or ``None``.
     """
 
     chen0: Any
@@ -158,6 +173,9 @@ class Scenario:
     chen: ChenParams = ChenParams()
     x0: Any = None
     z0: Any = 0.0
+    model: PlantParams | None = None
+    disturbance: Disturbance | None = None
+    noise: MeasurementNoise | None = None
 
     def __post_init__(self):
         require(self, "chen0", lambda v: v.shape[-1:] == (3,), "of shape (..., 3)")
@@ -207,24 +225,31 @@ def _tracking_error(y, sc: Scenario):
     return y[0] - sc.chen.scale * pick_axis(sc.axis, *y[6:9])
 
 
-def _rates(y, u, sc: Scenario, mode: str):
-    """The 9 rates of the tuple state ``y``: plant (27), z0' = x1 − r (17), Chen (28)."""
-    return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode), _tracking_error(y, sc),
-            *chen_rates(*y[6:9], sc.chen))
+def _rates(y, u, sc: Scenario, mode: str, t=0.0, e_noise=None):
+    """The 9 rates of the tuple state ``y`` at time t [s]: plant (27), z0' = x1 − r (17), Chen (28).
+
+    ``e_noise`` [m] is the held measurement noise of x1: the controller integrates the error
+    it measures, not the true one.
+    """
+    M = None if sc.disturbance is None else sc.disturbance.force(t, sc.plant.M)
+    e = _tracking_error(y, sc)
+    return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode, M),
+            e if e_noise is None else e + e_noise, *chen_rates(*y[6:9], sc.chen))
 
 
-def closed_loop_field(y, u, sc: Scenario, mode: str):
-    """ẏ of the packed state ``y`` (…, 9) under held current u: plant (27), z0' = x1 − r (17), Chen (28)."""
-    return jnp.stack(_rates(_unstack(y), u, sc, mode), -1)
+def closed_loop_field(y, u, sc: Scenario, mode: str, t=0.0):
+    """ẏ of the packed state ``y`` (…, 9) under held current u at time t [s]: plant (27),
+    z0' = x1 − r (17), Chen (28)."""
+    return jnp.stack(_rates(_unstack(y), u, sc, mode, t), -1)
 
 
-def _rk4(y, u, sc, mode, dt):
-    """One classical RK4 step of :func:`_rates` (the closed-loop field) on the tuple state ``y``."""
-    f = lambda y: _rates(y, u, sc, mode)  # noqa: E731
-    k1 = f(y)
-    k2 = f(_axpy(y, 0.5 * dt, k1))
-    k3 = f(_axpy(y, 0.5 * dt, k2))
-    k4 = f(_axpy(y, dt, k3))
+def _rk4(y, u, sc, mode, dt, t, e_noise):
+    """One classical RK4 step of :func:`_rates` (the closed-loop field) from time t on the tuple state ``y``."""
+    f = lambda y, t: _rates(y, u, sc, mode, t, e_noise)  # noqa: E731
+    k1 = f(y, t)
+    k2 = f(_axpy(y, 0.5 * dt, k1), t + 0.5 * dt)
+    k3 = f(_axpy(y, 0.5 * dt, k2), t + 0.5 * dt)
+    k4 = f(_axpy(y, dt, k3), t + dt)
     return tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
 
 
@@ -236,11 +261,13 @@ def _cast(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
-def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig):
-    """(u, s, u_over) at packed state ``y`` (9,): the sampled law (24) clipped to u_max, and how
+def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
+    """(u, s, u_over) at packed state ``y`` (9,): the sampled law (24) on the measured x1..x4
+    (``y`` plus ``noise``, shape (4,)) with the controller's model, clipped to u_max, and how
     far the command exceeded the limit [A]."""
     ref = reference_derivatives(y[6:9], sc.axis, sc.chen)
-    u, s = control(y[:5], y[5], ref, sc.plant, g)
+    x = y[:4] if noise is None else y[:4] + noise
+    u, s = control(x, y[5], ref, sc.plant if sc.model is None else sc.model, g)
     if cfg.u_max is None:
         return u, s, jnp.zeros_like(u)
     return jnp.clip(u, -cfg.u_max, cfg.u_max), s, jnp.maximum(jnp.abs(u) - cfg.u_max, 0.0)
@@ -278,8 +305,8 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     ps_bound = cfg.max_pressure_ratio
 
     def plant_step(carry, _):
-        y, k, u, acc = carry
-        y_new = _rk4(y, u, sc, cfg.friction, dt)
+        y, k, u, e_noise, acc = carry
+        y_new = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise)
         # The sum is non-finite iff some state is; a NaN fails both bounds too.
         ok = (
             jnp.isfinite(sum(y_new))
@@ -290,19 +317,25 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
         k = k + 1
         acc = acc.step(k * dt, _tracking_error(y_new, sc), jnp.abs(y_new[2]) / sc.plant.Ps, cfg.pressure_margin, diverged)
-        return (y_new, k, u, acc), None
+        return (y_new, k, u, e_noise, acc), None
 
     def control_step(carry, _):
-        y, k, u_prev, acc = carry
-        u, _, u_over = _controller(jnp.stack(y), sc, g, cfg)
+        y, k, u_prev, queue, acc = carry
+        noise = None if sc.noise is None else sc.noise.sample(k // cfg.control_every)
+        u, _, u_over = _controller(jnp.stack(y), sc, g, cfg, noise)
+        if cfg.delay:  # apply the oldest queued command, queue this one
+            u, queue = queue[0], queue[1:] + (u,)
+        e_noise = None if noise is None else noise[0]
         # u is held over the period, so its sums are taken once per sample, weighted.
         at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
         acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
+        inner = (y, k, u, e_noise, acc)
         if cfg.control_every == 1:
-            (y, k, u, acc), _ = plant_step((y, k, u, acc), None)
+            inner, _ = plant_step(inner, None)
         else:
-            (y, k, u, acc), _ = jax.lax.scan(plant_step, (y, k, u, acc), None, cfg.control_every)
-        return (y, k, u, acc), None
+            inner, _ = jax.lax.scan(plant_step, inner, None, cfg.control_every)
+        y, k, u, _, acc = inner
+        return (y, k, u, queue, acc), None
 
     if cfg.checkpoint:
         control_step = jax.checkpoint(control_step)
@@ -311,8 +344,8 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
         return carry, (jnp.stack(carry[0]), carry[1])
 
-    carry0 = (_unstack(y0), jnp.zeros((), jnp.int32), u0, Accumulator.zeros(dtype))
-    (yN, kN, uN, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
+    carry0 = (_unstack(y0), jnp.zeros((), jnp.int32), u0, (u0,) * cfg.delay, Accumulator.zeros(dtype))
+    (yN, kN, uN, _, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt)
     traj = None
     if cfg.record_every:
@@ -329,11 +362,14 @@ simulate = jax.jit(rollout, static_argnames="config")
 simulate.__doc__ = """Jitted :func:`rollout` for one scenario."""
 
 
-def batch_in_axes(tree, vector_fields=("chen0", "x0")):
-    """``vmap`` in_axes of a Scenario or Gains: 0 for leaves with a batch axis, None for shared ones."""
+def batch_in_axes(tree, vector_fields=("chen0", "x0", "sigma", "key")):
+    """``vmap`` in_axes of a Scenario or Gains: 0 for leaves with a batch axis, None for shared ones.
+
+    Leaves named in ``vector_fields`` are vectors per scenario (one more dimension).
+    """
 
     def axis(path, leaf):
-        base = 1 if any(getattr(k, "name", None) in vector_fields for k in path[:1]) else 0
+        base = 1 if path and getattr(path[-1], "name", None) in vector_fields else 0
         return 0 if jnp.ndim(leaf) > base else None
 
     return jax.tree_util.tree_map_with_path(axis, tree)

@@ -54,7 +54,8 @@ def pad_batch(tree, multiple: int):
 def shard_batch(tree, mesh: Mesh | None = None):
     """Place ``tree`` on ``mesh``: batched leaves split along their first axis, the rest replicated.
 
-    The batch size must be a multiple of the mesh size (see :func:`pad_batch`).
+    The batch size must be a multiple of the mesh size (see :func:`pad_batch`).  With several
+    processes (``jax.distributed``), every process passes the same host data.
     """
     mesh = batch_mesh() if mesh is None else mesh
     split = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
@@ -62,8 +63,14 @@ def shard_batch(tree, mesh: Mesh | None = None):
     n = _batch_size(tree)
     if n % mesh.size:
         raise ValueError(f"batch of {n} does not split over {mesh.size} devices; pad_batch it first")
+    def place(leaf, ax):
+        # Every process holds the whole (identical) host array and hands each of its devices
+        # its slice: the same call builds a global array on one host or across processes.
+        host = np.asarray(leaf)
+        return jax.make_array_from_callback(host.shape, split if ax == 0 else whole, lambda idx: host[idx])
+
     return jax.tree_util.tree_map(
-        lambda leaf, ax: jax.device_put(leaf, split if ax == 0 else whole),
+        place,
         tree,
         batch_in_axes(tree),
         is_leaf=lambda a: a is None,

@@ -58,9 +58,9 @@ def flow_root(x3, x4, p: PlantParams):
     return jnp.sqrt(jnp.maximum(rad, RADICAND_FLOOR * p.Ps))
 
 
-def _mechanics(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str):
-    """(ẋ1, ẋ2, ẋ3) shared by both models, eqs (2), (3), (6)."""
-    f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - p.M
+def _mechanics(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M=None):
+    """(ẋ1, ẋ2, ẋ3) shared by both models, eqs (2), (3), (6); ``M`` overrides ``p.M`` [N]."""
+    f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
     dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / p.m
     dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * flow_root(x3, x4, p) * x4
     return x2, dx2, dx3
@@ -78,12 +78,13 @@ def simulation_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"
     return jnp.stack(simulation_rates(*(x[..., i] for i in range(5)), u, p, fr, mode), -1)
 
 
-def simulation_rates(x1, x2, x3, x4, x5, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):
+def simulation_rates(x1, x2, x3, x4, x5, u, p: PlantParams, fr: FrictionParams, mode: str = "off", M=None):
     """:func:`simulation_field` on separate state arrays: returns the tuple (ẋ1, …, ẋ5).
 
     The closed loop calls this form, so a batch keeps one contiguous array per state.
+    ``M`` [N], if given, replaces the constant ``p.M`` (a time-varying disturbance at this instant).
     """
-    dx1, dx2, dx3 = _mechanics(x1, x2, x3, x4, p, fr, mode)
+    dx1, dx2, dx3 = _mechanics(x1, x2, x3, x4, p, fr, mode, M)
     dx5 = -p.cn * x4 - p.bn * x5 + p.an * u  # eq (7)
     return dx1, dx2, dx3, x5, dx5
 

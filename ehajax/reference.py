@@ -26,7 +26,7 @@ __all__ = [
 ]
 
 AXES = {"x": 0, "y": 1, "z": 2}
-SPLITS = {"train": 0, "heldout": 1, "val": 2}
+SPLITS = {"train": 0, "heldout": 1, "val": 2, "sweep": 3}
 #: Chen state the acceptance scenario starts from (on the attractor).
 PAPER_CHEN_START = (7.36964256, 10.64211111, 25.02141364)
 

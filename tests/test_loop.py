@@ -237,3 +237,85 @@ def test_recording_interval_fits_the_run():
     z = SimConfig(T=0.0012, dt=1e-5, control_every=4).recording(50)  # 120 steps, multiples of 4
     assert z.record_every == 40 and z.n_steps % z.record_every == 0
     assert SimConfig(T=0.01, dt=1e-5, control_every=10).recording(3).record_every == 10
+
+
+def _reference_loop(g, sc, cfg, n_ctrl):
+    """Step-by-step NumPy/Python re-statement of the digital loop: measure x1..x4 with noise,
+    compute (24) with the controller's model, clip, queue for ``cfg.delay`` samples, hold over
+    ``control_every`` RK4 steps of the closed-loop field at the right times, the integrator
+    fed the measured error.  Returns the state after every controller period."""
+    from ehajax import closed_loop_field, control, reference_derivatives
+
+    model = sc.plant if sc.model is None else sc.model
+    r0 = reference_derivatives(sc.chen0, sc.axis, sc.chen)
+    y = np.array([r0[0], r0[1], 0.0, 0.0, 0.0, 0.0, *np.asarray(sc.chen0)])
+
+    def law(y, noise):
+        u, _ = control(jnp.asarray(y[:4] + noise), y[5], reference_derivatives(jnp.asarray(y[6:9]), sc.axis, sc.chen), model, g)
+        return float(np.clip(u, -cfg.u_max, cfg.u_max))
+
+    queue = [law(y, np.zeros(4))] * cfg.delay
+    out, dt = [], cfg.dt
+    for j in range(n_ctrl):
+        noise = np.asarray(sc.noise.sample(j)) if sc.noise is not None else np.zeros(4)
+        queue.append(law(y, noise))
+        u = queue.pop(0)
+
+        def f(y, t):
+            d = np.array(closed_loop_field(jnp.asarray(y), u, sc, cfg.friction, t))
+            d[5] += noise[0]
+            return d
+
+        for i in range(cfg.control_every):
+            t = (j * cfg.control_every + i) * dt
+            k1 = f(y, t)
+            k2 = f(y + 0.5 * dt * k1, t + 0.5 * dt)
+            k3 = f(y + 0.5 * dt * k2, t + 0.5 * dt)
+            k4 = f(y + dt * k3, t + dt)
+            y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(y.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("delay", [0, 1, 2])
+def test_loop_matches_step_by_step_reference_with_delay_noise_disturbance_and_model(delay):
+    from ehajax import Disturbance, MeasurementNoise
+
+    sc = Scenario(
+        chen0=jnp.array(PAPER_CHEN_START), axis=1,
+        plant=PlantParams(m=20.0, alpha=1.3e10, M=150.0),
+        model=PlantParams(),  # the controller keeps the nominal model
+        disturbance=Disturbance(step=100.0, step_time=1e-3, sine=80.0, freq=200.0, phase=0.4),
+        noise=MeasurementNoise(sigma=jnp.array([1e-5, 1e-3, 1e5, 1e-6]), key=jnp.array([5, 9], jnp.uint32)),
+    )
+    cfg = SimConfig(T=3e-3, dt=1e-5, control_every=10, friction="hard", u_max=0.01, delay=delay,
+                    dtype="float64", record_every=10)
+    g = paper_placed_gains()
+    tr = simulate(g, sc, cfg).trajectory
+    want = _reference_loop(g, sc, cfg, 30)
+    np.testing.assert_allclose(np.asarray(tr.x[1:]), want[:, :5], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(tr.z0[1:]), want[:, 5], rtol=1e-9, atol=1e-15)
+
+
+def test_controller_model_defaults_to_the_plant_and_matters():
+    cfg = SimConfig(T=0.05, dt=1e-5, control_every=10, friction="hard", dtype="float64")
+    g, p = paper_placed_gains(), PlantParams(m=30.0, M=300.0)
+    own = float(simulate(g, Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=p), cfg).metrics.mse)
+    same = float(simulate(g, Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=p, model=p), cfg).metrics.mse)
+    nominal = float(simulate(g, Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=p, model=PlantParams()), cfg).metrics.mse)
+    assert own == same
+    assert nominal != own
+
+
+def test_delay_hurts_tracking():
+    """A one-sample computation delay adds phase lag: the same gains track worse."""
+    sc = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(M=300.0))
+    g = place(np.array([-60.0, -180.0, -190.0]), PlantParams(), k3=200.0, k4=1.9e8)
+    rms = [float(simulate(g, sc, SimConfig(T=0.3, dt=1e-5, control_every=10, friction="hard", u_max=0.01,
+                                         delay=d, dtype="float64")).metrics.rms_error) for d in (0, 1)]
+    assert rms[1] > 1.3 * rms[0]
+
+
+def test_bad_delay_raises():
+    with pytest.raises(ValueError, match="delay"):
+        SimConfig(delay=-1)

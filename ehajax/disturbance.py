@@ -1,0 +1,47 @@
+"""Time-varying disturbance force: a step and a sinusoid on top of the constant M of eq (3).
+
+The paper treats a constant M, which the integral state z0 of (17) rejects, and leaves the
+time-varying (unmatched) case for future work; this adds it to the plant only.  The controller
+never sees the disturbance.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._tree import pytree_dataclass, require
+
+__all__ = ["Disturbance"]
+
+
+@pytree_dataclass
+class Disturbance:
+    """``M(t) = M + step·[t ≥ step_time] + sine·sin(2π·freq·t + phase)`` [N], acting like M in (3).
+
+    Every field is a leaf: shape () for one scenario, (B,) for a batch.
+
+    Attributes:
+        step: step amplitude [N] (0 for none).
+        step_time: time of the step [s].
+        sine: sinusoid amplitude [N] (0 for none).
+        freq: sinusoid frequency [Hz].
+        phase: sinusoid phase at t = 0 [rad].
+    """
+
+    step: float = 0.0
+    step_time: float = 0.0
+    sine: float = 0.0
+    freq: float = 1.0
+    phase: float = 0.0
+
+    def __post_init__(self):
+        for name in ("step", "sine", "phase"):
+            require(self, name, lambda v: np.ones_like(v, bool), "finite")
+        require(self, "step_time", lambda v: v >= 0, ">= 0")
+        require(self, "freq", lambda v: v >= 0, ">= 0")
+
+    def force(self, t, M):
+        """M(t) [N] at time t [s] given the constant part M [N]."""
+        step = jnp.where(t >= self.step_time, self.step, jnp.zeros_like(self.step))
+        return M + step + self.sine * jnp.sin(2 * jnp.pi * self.freq * t + self.phase)

@@ -1,0 +1,50 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ehajax import Disturbance, PlantParams, Scenario, SimConfig, place, simulate
+
+_Q = np.sqrt(3.0 * (2 * 28 - 35))
+SETPOINT = jnp.array([_Q, _Q, 21.0])  # Chen equilibrium: a constant set-point
+
+
+def test_force_is_M_plus_step_plus_sine():
+    d = Disturbance(step=50.0, step_time=0.2, sine=10.0, freq=2.0, phase=0.3)
+    t = np.array([0.0, 0.1, 0.2, 0.35])
+    want = 300.0 + 50.0 * (t >= 0.2) + 10.0 * np.sin(2 * np.pi * 2.0 * t + 0.3)
+    np.testing.assert_allclose(np.asarray(d.force(jnp.asarray(t), 300.0)), want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [dict(step_time=-1.0), dict(freq=-2.0), dict(step=np.inf)])
+def test_bad_disturbance_raises(bad):
+    with pytest.raises(ValueError, match="Disturbance"):
+        Disturbance(**bad)
+
+
+def test_step_at_zero_equals_larger_constant_M():
+    """A step of A at t = 0 is the constant disturbance M + A (the same plant, bit for bit in f64)."""
+    g = place(np.array([-20.0, -25.0, -30.0]), PlantParams(), switch="tanh", phi=1e3)
+    cfg = SimConfig(T=0.05, dt=1e-5, control_every=10, friction="hard", dtype="float64")
+    a = simulate(g, Scenario(chen0=SETPOINT, plant=PlantParams(M=100.0), disturbance=Disturbance(step=200.0)), cfg)
+    b = simulate(g, Scenario(chen0=SETPOINT, plant=PlantParams(M=300.0)), cfg)
+    np.testing.assert_allclose(float(a.metrics.mse), float(b.metrics.mse), rtol=1e-12)
+
+
+def test_integral_action_rejects_a_step_but_not_a_sinusoid():
+    """A step in M is a new constant: z0 absorbs it and the error returns to zero.  A
+    sinusoid keeps the error oscillating at its frequency (the unmatched case of §V)."""
+    p = PlantParams(M=0.0)
+    g = place(np.array([-10.0, -12.0, -14.0]), p, switch="tanh", phi=1e3)
+    cfg = SimConfig(T=3.0, dt=1e-5, dtype="float64", record_every=100)
+
+    def err(d):
+        tr = simulate(g, Scenario(chen0=SETPOINT, plant=p, disturbance=d), cfg).trajectory
+        return np.asarray(tr.t), np.abs(np.asarray(tr.x[:, 0] - tr.ref[:, 0]))
+
+    t, e = err(Disturbance(step=300.0, step_time=1.0))
+    before = e[(t >= 0.8) & (t < 1.0)].mean()  # settled on the set-point
+    just_after = e[(t >= 1.0) & (t < 1.5)].mean()
+    assert just_after > 100 * before  # the step pushes the piston off
+    assert e[t >= 2.5].mean() < 0.002 * just_after  # and integral action brings it back
+    t, e = err(Disturbance(sine=300.0, freq=1.0))
+    assert e[t >= 2.5].mean() > 0.5 * e[(t >= 1.0) & (t < 1.5)].mean()  # a standing oscillation

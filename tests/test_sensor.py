@@ -1,0 +1,46 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ehajax import MeasurementNoise, PlantParams, Scenario, SimConfig, paper_placed_gains, simulate, simulate_batch
+from ehajax import stack_scenarios
+
+CFG = SimConfig(T=0.05, dt=1e-5, control_every=10, friction="hard", u_max=0.01, dtype="float64")
+SIGMA = np.array([2e-6, 2e-4, 5e4, 1e-7])
+
+
+def _sc(key, sigma=SIGMA, M=300.0):
+    return Scenario(chen0=jnp.array([-3.0, 2.0, 20.0]), plant=PlantParams(M=M),
+                    noise=MeasurementNoise(sigma=jnp.asarray(sigma), key=jnp.asarray(key, jnp.uint32)))
+
+
+def test_samples_have_the_given_standard_deviations():
+    n = MeasurementNoise(sigma=jnp.asarray(SIGMA), key=jnp.asarray([3, 4], jnp.uint32))
+    draws = np.stack([np.asarray(n.sample(i)) for i in range(4000)])
+    np.testing.assert_allclose(draws.std(0) / SIGMA, 1.0, atol=0.05)
+    np.testing.assert_allclose(draws.mean(0) / SIGMA, 0.0, atol=0.05)
+    assert np.abs(np.corrcoef(draws.T) - np.eye(4)).max() < 0.06  # independent states
+
+
+def test_bad_noise_raises():
+    with pytest.raises(ValueError, match="sigma"):
+        MeasurementNoise(sigma=[1.0, -1.0, 0.0, 0.0], key=[0, 0])
+    with pytest.raises(ValueError, match="sigma"):
+        MeasurementNoise(sigma=[1.0, 1.0], key=[0, 0])
+    with pytest.raises(ValueError, match="key"):
+        MeasurementNoise(sigma=[0.0] * 4, key=[0.5, 1.0])
+
+
+def test_zero_noise_is_no_noise():
+    a = simulate(paper_placed_gains(), _sc([1, 2], sigma=np.zeros(4)), CFG).metrics
+    b = simulate(paper_placed_gains(), Scenario(chen0=jnp.array([-3.0, 2.0, 20.0]), plant=PlantParams(M=300.0)), CFG).metrics
+    assert float(a.mse) == float(b.mse)
+
+
+def test_noise_is_a_function_of_key_only():
+    """Same key → same run, alone or inside a batch; another key → another run."""
+    g = paper_placed_gains()
+    alone = float(simulate(g, _sc([7, 1]), CFG).metrics.mse)
+    batch = stack_scenarios([_sc([7, 0], M=100.0), _sc([7, 1]), _sc([7, 2], M=500.0)])
+    assert float(simulate_batch(g, batch, CFG).metrics.mse[1]) == alone
+    assert float(simulate(g, _sc([7, 2]), CFG).metrics.mse) != alone

@@ -64,6 +64,8 @@ def shard_batch(tree, mesh: Mesh | None = None):
     if n % mesh.size:
         raise ValueError(f"batch of {n} does not split over {mesh.size} devices; pad_batch it first")
     def place(leaf, ax):
+        if leaf is None:  # an absent optional field (x0, noise, ...)
+            return None
         # Every process holds the whole (identical) host array and hands each of its devices
         # its slice: the same call builds a global array on one host or across processes.
         host = np.asarray(leaf)

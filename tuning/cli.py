@@ -1,4 +1,4 @@
-"""The ``eha`` command line: ``eha simulate``, ``reproduce``, ``bench``, ``tune``, ``export``, ``check-grad``.
+"""The ``eha`` command line: ``eha simulate``, ``reproduce``, ``bench``, ``tune``, ``sweep``, ``export``, ``check-grad``.
 
 Bad input anywhere prints one line ``eha: error: …`` on stderr and exits with status 2,
 without a traceback and without writing a partial output file.
@@ -155,6 +155,35 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--space", choices=("eigs", "raw"), default="eigs")
     c.add_argument("--phi", type=float, default=1e3)
     c.set_defaults(run=_check_grad)
+
+    w = sub.add_parser("sweep", help="Monte-Carlo robustness sweep of gain tables under an uncertainty spec",
+                       description="Run gain tables on the same N samples of plant/friction/disturbance/sensor "
+                                   "uncertainty x Chen segments, with a digital controller; writes samples.csv, "
+                                   "summary.json/md, figures.  Resumes a killed run from its last chunk.",
+                       epilog="Several processes: give --coordinator HOST:PORT --num-processes N --process-id I "
+                              "(or EHAJAX_COORDINATOR / EHAJAX_NUM_PROCESSES / EHAJAX_PROCESS_ID) to every "
+                              "process, or --distributed under Slurm.")
+    w.add_argument("--gains", nargs="+", required=True, metavar="TABLE",
+                   help="gains.json, gains.json#ROW, paper (placed design) or paper-table; several = compare them")
+    w.add_argument("--row", type=int, default=0, help="row of each gains.json without #ROW (default 0)")
+    w.add_argument("--samples", type=int, default=1000, help="number of uncertainty samples (default 1000)")
+    w.add_argument("--uncertainty", default="configs/uncertainty.toml", metavar="SPEC.toml",
+                   help="uncertainty spec (default configs/uncertainty.toml)")
+    w.add_argument("--seed", type=int, default=0, help="seed of the samples, segments and noise (default 0)")
+    w.add_argument("--out", default="results/sweep", help="output folder (default results/sweep)")
+    w.add_argument("--chunk", type=int, help="samples per chunk (default: sized to memory, at most 512)")
+    w.add_argument("--sensitivity-samples", type=int, default=256, metavar="K",
+                   help="gain sensitivities for the first K samples (10 extra runs each; 0 = none; default 256)")
+    w.add_argument("--sensitivity-step", type=float, default=0.05, metavar="H",
+                   help="relative gain step of the central differences (default 0.05)")
+    w.add_argument("--fresh", action="store_true", help="discard the chunks of an earlier run in --out")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    d = w.add_argument_group("several processes (jax.distributed)")
+    d.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
+    d.add_argument("--num-processes", type=int, help="number of processes")
+    d.add_argument("--process-id", type=int, help="this process's id, 0..N-1")
+    d.add_argument("--distributed", action="store_true", help="detect the cluster (Slurm, ...) automatically")
+    w.set_defaults(run=_sweep)
 
     b = sub.add_parser("bench", help="measure forward/gradient speed, baselines and step-size accuracy",
                        description="Benchmark the batched loop; writes bench.json and bench.md (see README).")
@@ -335,6 +364,35 @@ def _check_grad(a) -> int:
         worst = max(worst, rel)
         print(f"{'log ' + name:>10} {ad[i]:14.6e} {fd:14.6e} {rel:10.2e}")
     print(f"worst relative error {worst:.2e}")
+    return 0
+
+
+def _sweep(a) -> int:
+    from pathlib import Path
+
+    from tuning import distributed
+
+    distributed.initialize(a.coordinator, a.num_processes, a.process_id, auto=a.distributed)
+    from tuning.sweep import SweepSettings, resolve_gains, run_sweep
+    from tuning.uncertainty import load_spec
+
+    spec = load_spec(a.uncertainty)
+    sources = resolve_gains(a.gains, a.row)
+    settings = SweepSettings(samples=a.samples, seed=a.seed, chunk=a.chunk, sensitivity_samples=a.sensitivity_samples,
+                             sensitivity_step=a.sensitivity_step)
+    out = Path(a.out)
+    if distributed.is_main():
+        out.mkdir(parents=True, exist_ok=True)
+    summary = run_sweep(spec, sources, settings, out, fresh=a.fresh, progress=not a.quiet,
+                        log=lambda m: print(m, flush=True))
+    if summary is not None:
+        for label, t in summary["tables"].items():
+            r = t["rms_mm"]
+            stats = "all diverged" if r is None else (f"mean {r['mean']:.4g}  p95 {r['p95']:.4g}  "
+                                                      f"worst {r['worst']:.4g} mm")
+            print(f"{label}: RMS {stats}  failure rate {100 * t['failure_rate']:.1f} %  "
+                  f"diverged {t['n_diverged']}/{t['n']}")
+        print(f"wrote {out}/summary.json, summary.md, samples.csv, figures")
     return 0
 
 

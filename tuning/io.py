@@ -7,7 +7,9 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_write_text", "atomic_write_json", "atomic_savefig", "check_writable"]
+import numpy as np
+
+__all__ = ["atomic_write_text", "atomic_write_json", "atomic_savefig", "atomic_save_npz", "check_writable"]
 
 
 def check_writable(path) -> Path:
@@ -21,28 +23,35 @@ def check_writable(path) -> Path:
 
 
 def atomic_write_text(path, text: str) -> None:
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    _atomic(path, lambda tmp: Path(tmp).write_text(text))
 
 
 def atomic_write_json(path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
-def atomic_savefig(fig, path, **kw) -> None:
+def _atomic(path, write) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place."""
     p = Path(path)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=p.suffix)
     os.close(fd)
     try:
-        fig.savefig(tmp, **kw)
+        write(tmp)
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_savefig(fig, path, **kw) -> None:
+    _atomic(path, lambda tmp: fig.savefig(tmp, **kw))
+
+
+def atomic_save_npz(path, arrays: dict) -> None:
+    """``numpy.savez`` of ``arrays`` that appears whole or not at all (a killed run leaves no half chunk)."""
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    _atomic(path, write)

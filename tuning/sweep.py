@@ -1,0 +1,425 @@
+"""Monte-Carlo robustness sweep of gain tables: samples × Chen segments, in resumable chunks.
+
+Each sample is one draw of the uncertainty spec (plant, friction, disturbance, sensor noise),
+run on the same ``segments`` Chen segments (split ``"sweep"``, axes x, y, z in turn) with the
+digital controller of the spec; the controller keeps the nominal model.  Every gain table
+sees the identical samples, noise included, so tables compare sample by sample.
+
+Outputs in the sweep folder (all written atomically; ``chunks/`` holds the resume state):
+``samples.csv`` (one row per sample and table), ``summary.json``, ``summary.md``,
+``run.json`` (wall time, throughput, devices), and figures ``ecdf.png``,
+``error_vs_params.png``, ``failure_map.png``, ``comparison.png``, ``sensitivity.png``.
+
+Sensitivities are elasticities ∂log RMS / ∂log k_i per sample, by central differences of
+±``step`` on each gain of the hard-sign loop itself.  Autodiff is not used for them: the
+pathwise derivative of a 1 s chattering sampled loop grows without bound (its tangent passed
+1e30 in float64 on the tuned and the paper gains), and derivatives truncated to short windows
+were ~0 because the error responds to the gains over the slow closed-loop poles.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+import ehajax as eh
+
+from . import distributed as dist
+from .io import atomic_save_npz, atomic_write_json, atomic_write_text
+from .table import GAIN_KEYS, gains_from_row, gains_json, load
+
+__all__ = ["GainSource", "resolve_gains", "SweepSettings", "run_sweep", "chunk_scenarios", "per_sample",
+           "summarise", "rank_correlation", "BUILTIN_GAINS", "SAMPLE_METRICS", "SENS_GAINS"]
+
+BUILTIN_GAINS = {"paper": eh.paper_placed_gains, "paper-table": eh.paper_table_gains}
+SAMPLE_METRICS = ("rms_mm", "max_err_mm", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms_mA", "u_tv_per_s")
+SENS_GAINS = ("k0", "k1", "k2", "k3", "k4")
+_PLANT = ("m", "ks", "bd", "alpha", "beta", "gamma", "Ps", "an", "bn", "cn", "M")
+_DIST = ("step", "step_time", "sine", "freq", "phase")
+
+
+@dataclasses.dataclass(frozen=True)
+class GainSource:
+    """A gain table row to sweep: its label in outputs, its gains, and where it came from."""
+
+    label: str
+    gains: eh.Gains
+    origin: str
+
+
+def resolve_gains(items, row: int = 0) -> list[GainSource]:
+    """Gain tables from ``--gains`` items: ``paper`` (placed design), ``paper-table``, a
+    ``gains.json`` (row ``row``) or ``gains.json#N`` (row N)."""
+    out = []
+    for item in items:
+        if item in BUILTIN_GAINS:
+            out.append(GainSource(item, BUILTIN_GAINS[item](), item))
+            continue
+        path, _, r = item.partition("#")
+        try:
+            i = int(r) if r else row
+        except ValueError:
+            raise ValueError(f"--gains {item!r}: the row after '#' must be an integer") from None
+        rows = load(path)["rows"]
+        if not 0 <= i < len(rows):
+            raise ValueError(f"row {i} out of range: {path} has {len(rows)} rows")
+        p = Path(path)
+        label = p.parent.name if p.name == "gains.json" and p.parent.name else p.stem
+        out.append(GainSource(label + (f"#{i}" if i else ""), gains_from_row(rows[i]), f"{path}#{i}"))
+    labels = [s.label for s in out]
+    for j, s in enumerate(out):  # make labels unique: tuned, tuned (2), ...
+        if labels.count(s.label) > 1:
+            out[j] = dataclasses.replace(s, label=f"{s.label} ({labels[:j + 1].count(s.label)})")
+    if not out:
+        raise ValueError("--gains needs at least one gain table")
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSettings:
+    """What to run.  ``chunk`` None sizes chunks to memory (capped at ``max_chunk`` samples)."""
+
+    samples: int = 1000
+    seed: int = 0
+    chunk: int | None = None
+    max_chunk: int = 512
+    memory_fraction: float = 0.25
+    sensitivity_samples: int = 256
+    sensitivity_step: float = 0.05
+
+    def __post_init__(self):
+        if self.samples < 1:
+            raise ValueError(f"--samples must be >= 1, got {self.samples}")
+        if self.chunk is not None and self.chunk < 1:
+            raise ValueError(f"--chunk must be >= 1, got {self.chunk}")
+        if self.sensitivity_samples < 0:
+            raise ValueError(f"--sensitivity-samples must be >= 0, got {self.sensitivity_samples}")
+        if not 0 < self.sensitivity_step < 0.5:
+            raise ValueError(f"--sensitivity-step must be in (0, 0.5), got {self.sensitivity_step}")
+
+
+def chunk_scenarios(draws: dict, idx: np.ndarray, chen0: np.ndarray, seed: int, dtype=np.float32) -> eh.Scenario:
+    """The batched scenario of samples ``idx`` (C,) × segments (S, 3): C·S trajectories, sample-major.
+
+    Disturbance and noise are left out (``None``) when the spec fixes them at zero, so a
+    sweep without them runs the plain loop.
+    """
+    S = len(chen0)
+    rep, seg = np.repeat(idx, S), np.tile(np.arange(S), len(idx))
+    col = lambda name: np.asarray(draws[name][rep], dtype)  # noqa: E731
+    plant = eh.PlantParams(**{k: col(f"plant.{k}") for k in _PLANT})
+    friction = eh.FrictionParams(Fc=col("friction.Fc"), Fs=col("friction.Fs"), vs=col("friction.vs"))
+    disturbance = None
+    if any(np.any(draws[f"disturbance.{k}"] != 0) for k in ("step", "sine")):
+        disturbance = eh.Disturbance(**{k: col(f"disturbance.{k}") for k in _DIST})
+    noise = None
+    sigma = np.stack([draws[f"noise.x{i}"] for i in range(1, 5)], -1)
+    if np.any(sigma != 0):
+        key = np.stack([np.full(rep.shape, seed % 2**32), rep * S + seg], -1).astype(np.uint32)
+        noise = eh.MeasurementNoise(sigma=np.asarray(sigma[rep], dtype), key=key)
+    return eh.Scenario(chen0=np.asarray(chen0[seg], dtype), axis=(seg % 3).astype(np.int32), plant=plant,
+                       friction=friction, model=eh.PlantParams(), disturbance=disturbance, noise=noise)
+
+
+def per_sample(m: dict, n_seg: int, T: float) -> dict:
+    """Per-trajectory metrics (C·S,) → per-sample metrics (C,) over its segments (float64)."""
+    r = lambda k: np.asarray(m[k], np.float64).reshape(-1, n_seg)  # noqa: E731
+    return {
+        "rms_mm": 1e3 * np.sqrt(r("mse").mean(1)),
+        "max_err_mm": 1e3 * r("max_error").max(1),
+        "diverged": np.asarray(m["diverged"], bool).reshape(-1, n_seg).any(1),
+        "frac_u_limit": r("frac_u_limit").mean(1),
+        "max_x3_over_Ps": r("max_x3_over_Ps").max(1),
+        "u_rms_mA": 1e3 * np.sqrt((r("u_rms") ** 2).mean(1)),
+        "u_tv_per_s": r("u_tv").sum(1) / (n_seg * T),
+    }
+
+
+def _scaled(g: eh.Gains, name: str, factor: float) -> eh.Gains:
+    return g.replace(**{name: getattr(g, name) * factor})
+
+
+class _Runner:
+    """Runs one chunk of samples for every gain table on the devices of every process."""
+
+    def __init__(self, spec, sources, settings, draws, chen0, mesh):
+        self.spec, self.sources, self.s, self.draws, self.chen0, self.mesh = spec, sources, settings, draws, chen0, mesh
+        self.cfg = spec.digital.sim_config(spec.length)
+        self.S = len(chen0)
+
+    def _sim(self, g, sc):
+        m = eh.simulate_batch(g, sc, self.cfg).metrics
+        return dist.to_host({k: getattr(m, k) for k in ("mse", "max_error", "diverged", "frac_u_limit",
+                                                         "max_x3_over_Ps", "u_rms", "u_tv")})
+
+    def scenarios(self, idx):
+        return eh.shard_batch(chunk_scenarios(self.draws, idx, self.chen0, self.s.seed), self.mesh)
+
+    def bytes_per_trajectory(self, c: int) -> float:
+        """XLA's buffer assignment (arguments + outputs + temporaries) per trajectory at chunk c."""
+        sc = self.scenarios(np.zeros(c, int))
+        mem = eh.simulate_batch.lower(self.sources[0].gains, sc, self.cfg).compile().memory_analysis()
+        total = sum(getattr(mem, a, 0) or 0 for a in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                       "temp_size_in_bytes"))
+        return total / (c * self.S)
+
+    def run(self, lo: int, hi: int, c: int) -> tuple[dict, int]:
+        """Samples lo..hi−1, padded to c by repeating the last one.  Returns arrays per table and
+        the simulated trajectory-seconds."""
+        idx = np.arange(lo, lo + c).clip(max=hi - 1)
+        sc = self.scenarios(idx)
+        n, out, traj = hi - lo, {}, 0
+        n_sens = int(np.clip(self.s.sensitivity_samples - lo, 0, n))
+        for j, src in enumerate(self.sources):
+            base = per_sample(self._sim(src.gains, sc), self.S, self.spec.length)
+            traj += c * self.S
+            for k in SAMPLE_METRICS:
+                out[f"t{j}_{k}"] = base[k][:n]
+            el = np.full((n, len(SENS_GAINS)), np.nan)
+            if n_sens:
+                h = self.s.sensitivity_step
+                for i, name in enumerate(SENS_GAINS):
+                    up, dn = (per_sample(self._sim(_scaled(src.gains, name, f), sc), self.S, self.spec.length)
+                              for f in (1 + h, 1 - h))
+                    traj += 2 * c * self.S
+                    ok = ~(base["diverged"] | up["diverged"] | dn["diverged"])
+                    e = (np.log(up["rms_mm"]) - np.log(dn["rms_mm"])) / (np.log1p(h) - np.log1p(-h))
+                    el[:n_sens, i] = np.where(ok, e, np.nan)[:n_sens]
+            out[f"t{j}_elasticity"] = el
+        return out, traj
+
+
+def _manifest(spec, sources, s: SweepSettings, c: int) -> dict:
+    return {"schema": "ehajax.sweep/1", "spec": json.loads(spec.source), "seed": s.seed, "samples": s.samples,
+            "chunk": c, "gains": [{"label": g.label, **gains_json(g.gains)} for g in sources],
+            "sensitivity_samples": s.sensitivity_samples, "sensitivity_step": s.sensitivity_step}
+
+
+def _chunk_size(runner, s: SweepSettings, n_dev: int) -> tuple[int, dict]:
+    """Samples per chunk: ``--chunk``, else what fits ``memory_fraction`` of a device's memory
+    (host RAM shared by the local devices on a CPU), capped at ``max_chunk``; a multiple of
+    the device count."""
+    if s.chunk is not None:
+        return max(n_dev, s.chunk // n_dev * n_dev), {"source": "--chunk"}
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        budget = stats["bytes_limit"] * n_dev
+    else:
+        budget = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") * jax.process_count()
+    budget *= s.memory_fraction
+    probe = max(n_dev, 64 // n_dev * n_dev)
+    per = runner.bytes_per_trajectory(probe)
+    fit = int(budget // (per * runner.S))
+    c = max(n_dev, min(s.max_chunk, s.samples, fit) // n_dev * n_dev)
+    return c, {"source": "memory", "bytes_per_trajectory": per, "budget_bytes": budget, "fits_samples": fit}
+
+
+def _stats(v: np.ndarray) -> dict | None:
+    if v.size == 0:
+        return None
+    return {"mean": float(v.mean()), "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
+            "p99": float(np.percentile(v, 99)), "worst": float(v.max())}
+
+
+def _params_of(draws: dict, i: int, names) -> dict:
+    return {k: float(draws[k][i]) for k in names}
+
+
+def summarise(spec, sources, draws, results: dict, n: int, worst: int = 5) -> dict:
+    """summary.json: per table the RMS statistics over samples that did not diverge, the
+    failure rate (diverged, or RMS above ``[failure] rms_mm``), diverged samples listed with
+    their parameters, the worst cases, and sensitivities; then a paired comparison."""
+    names = spec.uncertain
+    tables = {}
+    for j, src in enumerate(sources):
+        r = {k: results[f"t{j}_{k}"] for k in SAMPLE_METRICS}
+        div = r["diverged"].astype(bool)
+        ok = ~div
+        rms = r["rms_mm"]
+        failed = div | (rms > spec.failure_rms_mm)
+        order = np.argsort(np.where(ok, rms, -np.inf))[::-1][: min(worst, int(ok.sum()))]
+        el = results[f"t{j}_elasticity"]
+        have = np.isfinite(el).all(1)
+        sens = None
+        if have.any():
+            e = el[have]
+            dom = np.argmax(np.abs(e), 1)
+            sens = {
+                "n": int(have.sum()),
+                "per_gain": {g: {"median": float(np.median(e[:, i])), "mean_abs": float(np.abs(e[:, i]).mean()),
+                                 "p05": float(np.percentile(e[:, i], 5)), "p95": float(np.percentile(e[:, i], 95)),
+                                 "dominant_fraction": float((dom == i).mean())} for i, g in enumerate(SENS_GAINS)},
+                # "where": the rank correlation of each gain's elasticity with each uncertain value
+                "rank_correlation": {p: {g: rank_correlation(draws[p][:n][have], e[:, i]) for i, g in enumerate(SENS_GAINS)}
+                                     for p in names},
+            }
+        tables[src.label] = {
+            "origin": src.origin, "gains": gains_json(src.gains),
+            "n": int(n), "n_diverged": int(div.sum()), "diverged_rate": float(div.mean()),
+            "n_failed": int(failed.sum()), "failure_rate": float(failed.mean()),
+            "rms_mm": _stats(rms[ok]), "max_err_mm": _stats(r["max_err_mm"][ok]),
+            "frac_u_limit_mean": float(r["frac_u_limit"][ok].mean()) if ok.any() else None,
+            "max_x3_over_Ps_worst": float(r["max_x3_over_Ps"][ok].max()) if ok.any() else None,
+            "diverged_samples": [{"sample": int(i), **_params_of(draws, i, names)} for i in np.flatnonzero(div)[:50]],
+            "worst_cases": [{"sample": int(i), "rms_mm": float(rms[i]), **_params_of(draws, i, names)} for i in order],
+            "rms_rank_correlation": {p: rank_correlation(draws[p][:n][ok], rms[ok]) for p in names},
+            "sensitivity": sens,
+        }
+    base = sources[0].label
+    comparison = {}
+    for j, src in enumerate(sources[1:], 1):
+        a, b = results["t0_rms_mm"], results[f"t{j}_rms_mm"]
+        ok = ~(results["t0_diverged"].astype(bool) | results[f"t{j}_diverged"].astype(bool))
+        comparison[f"{src.label} vs {base}"] = {
+            "n_both_finite": int(ok.sum()),
+            "fraction_better": float((b[ok] < a[ok]).mean()) if ok.any() else None,
+            "median_rms_ratio": float(np.median(b[ok] / a[ok])) if ok.any() else None,
+        }
+    return {"schema": "ehajax.sweep-summary/1", "samples": int(n), "segments": spec.segments,
+            "segment_length_s": spec.length, "method": spec.method, "failure_rms_mm": spec.failure_rms_mm,
+            "digital": dataclasses.asdict(spec.digital), "spec_digest": spec.digest,
+            "uncertain": {q.name: q.describe() for q in spec.quantities if q.dist is not None},
+            "fixed": {q.name: q.a for q in spec.quantities if q.dist is None},
+            "tables": tables, "comparison": comparison}
+
+
+def rank_correlation(x: np.ndarray, y: np.ndarray) -> float | None:
+    """Spearman rank correlation (ties broken by order), or None when undefined."""
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def _csv(spec, sources, draws, results, n) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    names = spec.uncertain
+    w.writerow(["sample", "gains", *names, *SAMPLE_METRICS, "failed", *(f"elasticity_{g}" for g in SENS_GAINS)])
+    for j, src in enumerate(sources):
+        r = {k: results[f"t{j}_{k}"] for k in SAMPLE_METRICS}
+        el = results[f"t{j}_elasticity"]
+        for i in range(n):
+            div = bool(r["diverged"][i])
+            mets = ["" if div and k != "diverged" else int(div) if k == "diverged" else f"{r[k][i]:.6g}"
+                    for k in SAMPLE_METRICS]
+            failed = int(div or r["rms_mm"][i] > spec.failure_rms_mm)
+            w.writerow([i, src.label, *(f"{draws[p][i]:.6g}" for p in names), *mets, failed,
+                        *("" if not np.isfinite(v) else f"{v:.4g}" for v in el[i])])
+    return buf.getvalue()
+
+
+def _markdown(summary: dict) -> str:
+    t = summary["tables"]
+    fmt = lambda v: "–" if v is None else f"{v:.4g}"  # noqa: E731
+    lines = [f"# Sweep: {summary['samples']} samples × {summary['segments']} Chen segments × "
+             f"{summary['segment_length_s']:g} s ({summary['method']})", "",
+             f"Digital controller: {summary['digital']['rate_hz']:g} Hz, delay {summary['digital']['delay']} sample(s), "
+             f"u_max {summary['digital']['u_max']} A, dt {summary['digital']['dt']:g} s, friction "
+             f"{summary['digital']['friction']}.  Failure: diverged or RMS > {summary['failure_rms_mm']:g} mm.", "",
+             "| gains | mean RMS [mm] | p50 | p95 | p99 | worst | failure rate | diverged |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, s in t.items():
+        r = s["rms_mm"] or dict.fromkeys(("mean", "p50", "p95", "p99", "worst"))
+        lines.append(f"| {label} | {fmt(r['mean'])} | {fmt(r['p50'])} | {fmt(r['p95'])} | {fmt(r['p99'])} | "
+                     f"{fmt(r['worst'])} | {100 * s['failure_rate']:.1f} % | {s['n_diverged']} |")
+    for k, c in summary["comparison"].items():
+        if c["fraction_better"] is not None:
+            lines.append(f"\n{k}: better on {100 * c['fraction_better']:.1f} % of {c['n_both_finite']} paired samples, "
+                         f"median RMS ratio {c['median_rms_ratio']:.3g}.")
+    lines.append("\nUncertain: " + "; ".join(f"{k} ~ {v}" for k, v in summary["uncertain"].items()) + ".")
+    for label, s in t.items():
+        if s["sensitivity"]:
+            pg = s["sensitivity"]["per_gain"]
+            lines.append(f"\nSensitivity of {label} (∂log RMS/∂log k, {s['sensitivity']['n']} samples, median "
+                         f"[p05, p95]): " + ", ".join(f"{g} {v['median']:+.2f} [{v['p05']:+.2f}, {v['p95']:+.2f}]"
+                                                       for g, v in pg.items()) + ".")
+    return "\n".join(lines) + "\n"
+
+
+def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = False, progress: bool = True,
+              log=print) -> dict | None:
+    """Run (or resume) a sweep into ``out``; returns the summary on process 0, None elsewhere."""
+    import jax
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    main = dist.is_main()
+    mesh = eh.batch_mesh()
+    n_dev = mesh.size
+    draws = spec.sample(settings.samples, settings.seed)
+    chen0 = eh.sample_segments(spec.segments, seed=settings.seed, split="sweep")
+    runner = _Runner(spec, sources, settings, draws, chen0, mesh)
+    c, sizing = _chunk_size(runner, settings, n_dev)
+    n_chunks = math.ceil(settings.samples / c)
+    chunks = out / "chunks"
+    manifest = _manifest(spec, sources, settings, c)
+
+    status = np.zeros(n_chunks + 1, np.int32)  # [error, done per chunk], decided on process 0
+    if main:
+        if fresh and chunks.exists():
+            shutil.rmtree(chunks)
+        chunks.mkdir(parents=True, exist_ok=True)
+        mpath = chunks / "manifest.json"
+        if mpath.exists():
+            old = json.loads(mpath.read_text())
+            if old != manifest:
+                status[0] = 1
+                diff = sorted(k for k in manifest if old.get(k) != manifest[k])
+            else:
+                status[1:] = [(chunks / f"{i:05d}.npz").exists() for i in range(n_chunks)]
+        else:
+            atomic_write_json(mpath, manifest)
+    status = dist.broadcast(status)
+    if status[0]:
+        raise ValueError(f"{out} holds a different sweep (differs in: {', '.join(diff) if main else '?'}); "
+                         "use another --out or --fresh")
+    done = status[1:].astype(bool)
+    if main and done.any():
+        log(f"resuming: {int(done.sum())} of {n_chunks} chunks already done in {chunks}")
+    if main:
+        log(f"sweep: {settings.samples} samples x {spec.segments} segments x {spec.length:g} s x {len(sources)} "
+            f"gain tables; {n_chunks} chunks of {c} samples on {n_dev} devices, {jax.process_count()} process(es)")
+    traj_s, t_run = 0.0, time.perf_counter()
+    bar = tqdm(total=n_chunks, initial=int(done.sum()), desc="sweep", unit="chunk", disable=not (progress and main))
+    for i in np.flatnonzero(~done):
+        lo, hi = int(i) * c, min((int(i) + 1) * c, settings.samples)
+        res, traj = runner.run(lo, hi, c)
+        traj_s += traj * spec.length
+        if main:
+            atomic_save_npz(chunks / f"{i:05d}.npz", res)
+        bar.update(1)
+        bar.set_postfix_str(f"{traj_s / (time.perf_counter() - t_run):.0f} traj-s/s")
+    bar.close()
+    if not main:
+        return None
+    parts = [np.load(chunks / f"{i:05d}.npz") for i in range(n_chunks)]
+    results = {k: np.concatenate([p[k] for p in parts]) for k in parts[0].files}
+    n = settings.samples
+    summary = summarise(spec, sources, draws, results, n)
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "summary.md", _markdown(summary))
+    atomic_write_text(out / "samples.csv", _csv(spec, sources, draws, results, n))
+    from .plots import sweep_figures
+
+    sweep_figures(out, spec, sources, draws, results, n)
+    wall = time.perf_counter() - t0
+    run = {"wall_s": wall, "compute_s": time.perf_counter() - t_run, "simulated_trajectory_s": traj_s,
+           "throughput_traj_s_per_s": traj_s / max(wall, 1e-9), "chunks_run": int((~done).sum()),
+           "chunks_resumed": int(done.sum()), "chunk": c, "chunk_sizing": sizing, "devices": n_dev,
+           "processes": jax.process_count(), "platform": jax.devices()[0].platform}
+    atomic_write_json(out / "run.json", run)
+    log(f"throughput: {run['throughput_traj_s_per_s']:.0f} simulated trajectory-s per wall-s "
+        f"({traj_s:.0f} traj-s in {wall:.1f} s, {n_dev} devices, {jax.process_count()} process(es))")
+    return summary

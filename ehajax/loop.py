@@ -225,31 +225,41 @@ def _tracking_error(y, sc: Scenario):
     return y[0] - sc.chen.scale * pick_axis(sc.axis, *y[6:9])
 
 
-def _rates(y, u, sc: Scenario, mode: str, t=0.0, e_noise=None):
-    """The 9 rates of the tuple state ``y`` at time t [s]: plant (27), z0' = x1 − r (17), Chen (28).
+def _rates(y, u, sc: Scenario, mode: str, M=None, e_noise=None):
+    """The 9 rates of the tuple state ``y``: plant (27), z0' = x1 − r (17), Chen (28).
 
-    ``e_noise`` [m] is the held measurement noise of x1: the controller integrates the error
-    it measures, not the true one.
+    ``M`` [N] replaces ``sc.plant.M`` (the disturbance at this instant); ``e_noise`` [m] is the
+    held measurement noise of x1: the controller integrates the error it measures.
     """
-    M = None if sc.disturbance is None else sc.disturbance.force(t, sc.plant.M)
     e = _tracking_error(y, sc)
     return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode, M),
             e if e_noise is None else e + e_noise, *chen_rates(*y[6:9], sc.chen))
 
 
+def _disturbance(sc: Scenario, t):
+    """M(t) [N], or ``None`` (the constant ``sc.plant.M``) without a time-varying disturbance."""
+    return None if sc.disturbance is None else sc.disturbance.force(t, sc.plant.M)
+
+
 def closed_loop_field(y, u, sc: Scenario, mode: str, t=0.0):
     """ẏ of the packed state ``y`` (…, 9) under held current u at time t [s]: plant (27),
     z0' = x1 − r (17), Chen (28)."""
-    return jnp.stack(_rates(_unstack(y), u, sc, mode, t), -1)
+    return jnp.stack(_rates(_unstack(y), u, sc, mode, _disturbance(sc, t)), -1)
 
 
 def _rk4(y, u, sc, mode, dt, t, e_noise):
-    """One classical RK4 step of :func:`_rates` (the closed-loop field) from time t on the tuple state ``y``."""
-    f = lambda y, t: _rates(y, u, sc, mode, t, e_noise)  # noqa: E731
-    k1 = f(y, t)
-    k2 = f(_axpy(y, 0.5 * dt, k1), t + 0.5 * dt)
-    k3 = f(_axpy(y, 0.5 * dt, k2), t + 0.5 * dt)
-    k4 = f(_axpy(y, dt, k3), t + dt)
+    """One classical RK4 step of :func:`_rates` (the closed-loop field) from time t on the tuple state ``y``.
+
+    The disturbance is sampled once per step, at its midpoint t + dt/2, like the held current:
+    it is slow against dt (a 40 Hz sinusoid at dt = 1e-5 s is off by (ω·dt)²/24 ≈ 3e-7 of its
+    amplitude), and one sine per step instead of four cut the cost of a disturbed run.
+    """
+    M = _disturbance(sc, t + 0.5 * dt)
+    f = lambda y: _rates(y, u, sc, mode, M, e_noise)  # noqa: E731
+    k1 = f(y)
+    k2 = f(_axpy(y, 0.5 * dt, k1))
+    k3 = f(_axpy(y, 0.5 * dt, k2))
+    k4 = f(_axpy(y, dt, k3))
     return tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
 
 

@@ -267,11 +267,11 @@ def _reference_loop(g, sc, cfg, n_ctrl):
             return d
 
         for i in range(cfg.control_every):
-            t = (j * cfg.control_every + i) * dt
+            t = (j * cfg.control_every + i + 0.5) * dt  # the disturbance is held at each step's midpoint
             k1 = f(y, t)
-            k2 = f(y + 0.5 * dt * k1, t + 0.5 * dt)
-            k3 = f(y + 0.5 * dt * k2, t + 0.5 * dt)
-            k4 = f(y + dt * k3, t + dt)
+            k2 = f(y + 0.5 * dt * k1, t)
+            k3 = f(y + 0.5 * dt * k2, t)
+            k4 = f(y + dt * k3, t)
             y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         out.append(y.copy())
     return np.array(out)

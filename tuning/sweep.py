@@ -174,14 +174,14 @@ class _Runner:
 
     def run(self, lo: int, hi: int, c: int) -> tuple[dict, int]:
         """Samples lo..hi−1, padded to c by repeating the last one.  Returns arrays per table and
-        the simulated trajectory-seconds."""
+        how many (unpadded) trajectories were simulated."""
         idx = np.arange(lo, lo + c).clip(max=hi - 1)
         sc = self.scenarios(idx)
         n, out, traj = hi - lo, {}, 0
         n_sens = int(np.clip(self.s.sensitivity_samples - lo, 0, n))
         for j, src in enumerate(self.sources):
             base = per_sample(self._sim(src.gains, sc), self.S, self.spec.length)
-            traj += c * self.S
+            traj += n * self.S
             for k in SAMPLE_METRICS:
                 out[f"t{j}_{k}"] = base[k][:n]
             el = np.full((n, len(SENS_GAINS)), np.nan)
@@ -190,7 +190,7 @@ class _Runner:
                 for i, name in enumerate(SENS_GAINS):
                     up, dn = (per_sample(self._sim(_scaled(src.gains, name, f), sc), self.S, self.spec.length)
                               for f in (1 + h, 1 - h))
-                    traj += 2 * c * self.S
+                    traj += 2 * n * self.S
                     ok = ~(base["diverged"] | up["diverged"] | dn["diverged"])
                     e = (np.log(up["rms_mm"]) - np.log(dn["rms_mm"])) / (np.log1p(h) - np.log1p(-h))
                     el[:n_sens, i] = np.where(ok, e, np.nan)[:n_sens]

@@ -1,0 +1,212 @@
+"""eha sweep: reproducibility, resume after a kill, devices and processes, divergence, bad input.
+
+Runs go through the real command in subprocesses (``python -m tuning.cli``), each with its own
+forced host device count, as a user would launch them."""
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from tuning.cli import main
+from tuning.sweep import resolve_gains
+
+SPEC = """
+[sampling]
+method = "lhs"
+[reference]
+segments = 2
+length = 0.05
+[digital]
+rate_hz = 10000.0
+delay = 1
+[plant]
+m = { dist = "uniform", rel = 0.2 }
+alpha = { dist = "lognormal", rel = 0.25 }
+M = { dist = "uniform", low = 0.0, high = 600.0 }
+[friction]
+Fc = { dist = "uniform", low = 50.0, high = 150.0 }
+[disturbance]
+step = { dist = "uniform", low = -200.0, high = 200.0 }
+step_time = 0.02
+sine = 50.0
+freq = { dist = "uniform", low = 1.0, high = 40.0 }
+[noise]
+x1 = 1e-6
+x3 = 2e4
+"""
+# M far beyond what the cylinder can hold (Λa·Ps ≈ 3.4 kN): most samples diverge.
+DIVERGING = """
+[reference]
+segments = 1
+length = 0.2
+[plant]
+M = { dist = "uniform", low = 0.0, high = 1e5 }
+"""
+GAINS = ["results/tuned/gains.json", "paper"]
+
+
+def _eha(args, devices=1, env=None, wait=True):
+    e = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu",
+         **(env or {})}
+    cmd = [sys.executable, "-m", "tuning.cli", "sweep", *args]
+    if not wait:
+        return subprocess.Popen(cmd, env=e, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    r = subprocess.run(cmd, env=e, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r.stdout
+
+
+def _args(spec, out, *extra, samples=12, chunk=4):
+    return ["--gains", *GAINS, "--samples", str(samples), "--uncertainty", str(spec), "--out", str(out),
+            "--chunk", str(chunk), "--sensitivity-samples", "4", "--quiet", *extra]
+
+
+@pytest.fixture(scope="module")
+def spec(tmp_path_factory):
+    p = tmp_path_factory.mktemp("spec") / "spec.toml"
+    p.write_text(SPEC)
+    return p
+
+
+@pytest.fixture(scope="module")
+def reference_run(spec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    stdout = _eha(_args(spec, out))
+    return out, stdout
+
+
+def _same(a, b):
+    for name in ("summary.json", "samples.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_sweep_writes_summary_csv_figures_and_throughput(reference_run):
+    out, stdout = reference_run
+    s = json.loads((out / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in summary"))
+    assert set(s["tables"]) == {"tuned", "paper"} and s["samples"] == 12
+    for t in s["tables"].values():
+        assert set(t["rms_mm"]) == {"mean", "p50", "p95", "p99", "worst"}
+        assert 0 <= t["failure_rate"] <= 1 and len(t["worst_cases"]) == 5
+        assert "plant.alpha" in t["worst_cases"][0] and t["sensitivity"]["n"] == 4
+    assert "tuned vs paper" not in s["comparison"] and "paper vs tuned" in s["comparison"]
+    rows = (out / "samples.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 12 and rows[0].startswith("sample,gains,plant.m,plant.alpha")
+    for fig in ("ecdf", "error_vs_params", "failure_map", "comparison", "sensitivity"):
+        assert (out / f"{fig}.png").stat().st_size > 10_000
+    assert "simulated trajectory-s per wall-s" in stdout
+    run = json.loads((out / "run.json").read_text())
+    assert run["simulated_trajectory_s"] == pytest.approx(2 * 12 * 2 * 0.05 * (1 + 10 * 4 / 12))
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers(spec, reference_run, tmp_path):
+    _eha(_args(spec, tmp_path / "a"))
+    _same(reference_run[0], tmp_path / "a")
+    _eha(_args(spec, tmp_path / "b", "--seed", "1"))
+    assert (tmp_path / "b" / "samples.csv").read_bytes() != (reference_run[0] / "samples.csv").read_bytes()
+
+
+def test_one_and_two_devices_give_identical_results(spec, reference_run, tmp_path):
+    _eha(_args(spec, tmp_path), devices=2)
+    assert json.loads((tmp_path / "run.json").read_text())["devices"] == 2
+    _same(reference_run[0], tmp_path)
+
+
+def test_two_processes_give_the_same_results_as_one(spec, reference_run, tmp_path):
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    procs = [_eha(_args(spec, tmp_path), wait=False, env={
+        "EHAJAX_COORDINATOR": f"localhost:{port}", "EHAJAX_NUM_PROCESSES": "2", "EHAJAX_PROCESS_ID": str(i)})
+        for i in range(2)]
+    logs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], logs
+    assert json.loads((tmp_path / "run.json").read_text())["processes"] == 2
+    _same(reference_run[0], tmp_path)
+
+
+def test_resume_after_kill_gives_the_uninterrupted_result(spec, reference_run, tmp_path):
+    args = _args(spec, tmp_path, "--sensitivity-samples", "12", samples=12, chunk=1)
+    ref = tmp_path / "ref"
+    _eha([a if a != str(tmp_path) else str(ref) for a in args])
+    n_chunks = 12
+    p = _eha(args, wait=False)
+    first = tmp_path / "chunks" / "00000.npz"
+    t0 = time.time()
+    while not first.exists() and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.01)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = len(list((tmp_path / "chunks").glob("0*.npz")))
+    assert 1 <= done < n_chunks, f"the kill landed after {done} of {n_chunks} chunks"
+    assert not (tmp_path / "summary.json").exists()
+    stdout = _eha(args)
+    assert f"resuming: {done} of {n_chunks} chunks already done" in stdout
+    assert json.loads((tmp_path / "run.json").read_text())["chunks_run"] == n_chunks - done
+    _same(ref, tmp_path)
+
+
+def test_changed_sweep_in_the_same_folder_is_refused_unless_fresh(spec, tmp_path, capsys):
+    args = _args(spec, tmp_path, samples=4)
+    assert main(["sweep", *args]) == 0
+    assert main(["sweep", *args, "--seed", "5"]) == 2
+    assert "holds a different sweep (differs in: seed)" in capsys.readouterr().err
+    assert main(["sweep", *args, "--seed", "5", "--fresh"]) == 0
+
+
+def test_diverged_samples_are_counted_listed_and_never_nan(tmp_path):
+    spec = tmp_path / "div.toml"
+    spec.write_text(DIVERGING)
+    assert main(["sweep", "--gains", *GAINS, "--samples", "16", "--uncertainty", str(spec), "--out", str(tmp_path),
+                 "--sensitivity-samples", "16", "--quiet"]) == 0
+    text = (tmp_path / "summary.json").read_text()
+    s = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in summary.json"))
+    for t in s["tables"].values():
+        assert 0 < t["n_diverged"] < 16 and len(t["diverged_samples"]) == t["n_diverged"]
+        assert all(d["plant.M"] > 3000 for d in t["diverged_samples"])  # beyond the cylinder's force
+        assert t["failure_rate"] >= t["diverged_rate"] and math.isfinite(t["rms_mm"]["worst"])
+        assert t["sensitivity"]["n"] <= 16 - t["n_diverged"]
+    rows = [r.split(",") for r in (tmp_path / "samples.csv").read_text().splitlines()[1:]]
+    for r in rows:
+        if r[4] == "1":  # diverged: no metric is written
+            assert r[3] == "" and r[-1] == ""
+    assert "nan" not in (tmp_path / "samples.csv").read_text().lower()
+
+
+@pytest.mark.parametrize("spec_text, match", [
+    ("[plant]\nmass = 3.0\n", "unknown key"),
+    ("[plant\n", "invalid TOML"),
+    ('[plant]\nm = { dist = "normal", mean = 24, sd = 40 }\n', "outside its domain"),
+])
+def test_bad_spec_exits_2_with_one_line(tmp_path, capsys, spec_text, match):
+    p = tmp_path / "bad.toml"
+    p.write_text(spec_text)
+    assert main(["sweep", "--gains", "paper", "--samples", "500", "--uncertainty", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("eha: error:") and match in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--gains", "nothere.json"], "No such file"),
+    (["--gains", "results/tuned/gains.json#3"], "row 3 out of range"),
+    (["--gains", "paper", "--samples", "0"], "--samples"),
+    (["--gains", "paper", "--uncertainty", "nope.toml"], "not found"),
+    (["--gains", "paper", "--coordinator", "localhost:1"], "--num-processes"),
+])
+def test_bad_options_exit_2(tmp_path, capsys, args, match):
+    assert main(["sweep", *args, "--out", str(tmp_path)]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_gain_labels():
+    labels = [s.label for s in resolve_gains(["results/tuned/gains.json", "paper", "paper", "results/tuned/gains.json#0"])]
+    assert labels == ["tuned (1)", "paper (1)", "paper (2)", "tuned (2)"]
+    assert np.isclose(resolve_gains(["paper"])[0].gains.k4, 9.6e7)

@@ -1,4 +1,4 @@
-# make run  : create .venv if missing, install, run the main job: reproduce the paper, tune, validate
+# make run  : create .venv if missing, install, run the main job: reproduce the paper, tune, validate, sweep
 # make test : create .venv if missing, install, run the tests
 PYTHON ?= python3
 VENV := .venv
@@ -20,6 +20,7 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/eha reproduce --out results/paper
 	$(BIN)/eha tune --out results/tuned
+	$(BIN)/eha sweep --gains results/tuned/gains.json paper --samples 2000 --out results/sweep --fresh
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

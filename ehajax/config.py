@@ -23,7 +23,7 @@ from .loop import SimConfig
 from .params import FrictionParams, PlantParams
 from .reference import AXES, PAPER_CHEN_START, ChenParams
 
-__all__ = ["Setup", "load_config", "config_from_dict", "PRECISIONS"]
+__all__ = ["Setup", "load_config", "config_from_dict", "check_tables", "read_toml", "PRECISIONS"]
 
 PRECISIONS = {"f32": "float32", "f64": "float64"}
 _PLANT = tuple(f.name for f in dataclasses.fields(PlantParams))
@@ -57,16 +57,21 @@ def _float(section, key, v):
     return float(v)
 
 
-def config_from_dict(d: dict) -> Setup:
-    """Build a :class:`Setup` from nested tables (as parsed from TOML); ``ValueError`` on bad input."""
+def check_tables(d: dict, keys: dict, what: str = "config") -> None:
+    """``ValueError`` naming any table of ``d`` not in ``keys`` or key not in ``keys[table]``."""
     for section, table in d.items():
-        if section not in _KEYS:
-            raise ValueError(f"unknown config table [{section}] (known: {', '.join(_KEYS)})")
+        if section not in keys:
+            raise ValueError(f"unknown {what} table [{section}] (known: {', '.join(keys)})")
         if not isinstance(table, dict):
             raise ValueError(f"[{section}] must be a table")
-        unknown = sorted(set(table) - set(_KEYS[section]))
+        unknown = sorted(set(table) - set(keys[section]))
         if unknown:
-            raise ValueError(f"unknown key(s) in [{section}]: {', '.join(unknown)}")
+            raise ValueError(f"unknown key(s) in [{section}]: {', '.join(unknown)} (known: {', '.join(keys[section])})")
+
+
+def config_from_dict(d: dict) -> Setup:
+    """Build a :class:`Setup` from nested tables (as parsed from TOML); ``ValueError`` on bad input."""
+    check_tables(d, _KEYS)
     get = lambda s: d.get(s, {})  # noqa: E731
 
     plant = PlantParams(**{k: _float("plant", k, v) for k, v in get("plant").items()})
@@ -117,12 +122,17 @@ def config_from_dict(d: dict) -> Setup:
     return Setup(plant, friction, chen, gains, sim, AXES[axis_name], start)
 
 
-def load_config(path) -> dict:
+def read_toml(path, what: str = "config file") -> dict:
     """Parse a TOML file into nested tables (``ValueError`` with the file name on bad TOML)."""
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
-        raise ValueError(f"config file not found: {path}") from None
+        raise ValueError(f"{what} not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"invalid TOML in {path}: {e}") from None
+
+
+def load_config(path) -> dict:
+    """Parse a config TOML file into nested tables (``ValueError`` with the file name on bad TOML)."""
+    return read_toml(path)

@@ -103,7 +103,7 @@ def test_sweep_writes_summary_csv_figures_and_throughput(reference_run):
         assert (out / f"{fig}.png").stat().st_size > 10_000
     assert "simulated trajectory-s per wall-s" in stdout
     run = json.loads((out / "run.json").read_text())
-    assert run["simulated_trajectory_s"] == pytest.approx(2 * 12 * 2 * 0.05 * (1 + 10 * 4 / 12))
+    assert run["simulated_trajectory_s"] == pytest.approx(2 * (12 + 10 * 4) * 2 * 0.05)  # 4 samples x 10 FD runs
 
 
 def test_same_seed_same_numbers_other_seed_other_numbers(spec, reference_run, tmp_path):
@@ -210,3 +210,14 @@ def test_gain_labels():
     labels = [s.label for s in resolve_gains(["results/tuned/gains.json", "paper", "paper", "results/tuned/gains.json#0"])]
     assert labels == ["tuned (1)", "paper (1)", "paper (2)", "tuned (2)"]
     assert np.isclose(resolve_gains(["paper"])[0].gains.k4, 9.6e7)
+
+
+def test_chunks_are_sized_from_xla_memory_when_not_given(spec, tmp_path):
+    assert main(["sweep", "--gains", "paper", "--samples", "6", "--uncertainty", str(spec), "--out", str(tmp_path),
+                 "--sensitivity-samples", "0", "--quiet"]) == 0
+    run = json.loads((tmp_path / "run.json").read_text())
+    sizing = run["chunk_sizing"]
+    assert sizing["source"] == "memory" and sizing["bytes_per_trajectory"] > 0
+    assert sizing["fits_samples"] > 6 and run["chunk"] == 6  # everything fits: one chunk of all samples
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["tables"]["paper"]["sensitivity"] is None and s["comparison"] == {}

@@ -35,7 +35,7 @@ import ehajax as eh
 
 from . import distributed as dist
 from .io import atomic_save_npz, atomic_write_json, atomic_write_text
-from .table import GAIN_KEYS, gains_from_row, gains_json, load
+from .table import gains_from_row, gains_json, load
 
 __all__ = ["GainSource", "resolve_gains", "SweepSettings", "run_sweep", "chunk_scenarios", "per_sample",
            "summarise", "rank_correlation", "BUILTIN_GAINS", "SAMPLE_METRICS", "SENS_GAINS"]
@@ -179,6 +179,9 @@ class _Runner:
         sc = self.scenarios(idx)
         n, out, traj = hi - lo, {}, 0
         n_sens = int(np.clip(self.s.sensitivity_samples - lo, 0, n))
+        if n_sens:  # only the first n_sens samples, padded to a multiple of the devices
+            n_dev = self.mesh.size
+            sc_sens = self.scenarios(np.arange(lo, lo + -(-n_sens // n_dev) * n_dev).clip(max=lo + n_sens - 1))
         for j, src in enumerate(self.sources):
             base = per_sample(self._sim(src.gains, sc), self.S, self.spec.length)
             traj += n * self.S
@@ -188,18 +191,33 @@ class _Runner:
             if n_sens:
                 h = self.s.sensitivity_step
                 for i, name in enumerate(SENS_GAINS):
-                    up, dn = (per_sample(self._sim(_scaled(src.gains, name, f), sc), self.S, self.spec.length)
+                    up, dn = (per_sample(self._sim(_scaled(src.gains, name, f), sc_sens), self.S, self.spec.length)
                               for f in (1 + h, 1 - h))
-                    traj += 2 * n * self.S
-                    ok = ~(base["diverged"] | up["diverged"] | dn["diverged"])
+                    traj += 2 * n_sens * self.S
+                    up, dn = ({k: v[:n_sens] for k, v in r.items()} for r in (up, dn))
+                    ok = ~(base["diverged"][:n_sens] | up["diverged"] | dn["diverged"])
                     e = (np.log(up["rms_mm"]) - np.log(dn["rms_mm"])) / (np.log1p(h) - np.log1p(-h))
-                    el[:n_sens, i] = np.where(ok, e, np.nan)[:n_sens]
+                    el[:n_sens, i] = np.where(ok, e, np.nan)
             out[f"t{j}_elasticity"] = el
         return out, traj
 
 
+def _code_digest() -> str:
+    """Hash of the simulator and sweep sources: chunks from other code are not resumed."""
+    import hashlib
+
+    from . import uncertainty
+
+    files = sorted(Path(eh.__file__).parent.glob("*.py")) + [Path(__file__), Path(uncertainty.__file__)]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _manifest(spec, sources, s: SweepSettings, c: int) -> dict:
-    return {"schema": "ehajax.sweep/1", "spec": json.loads(spec.source), "seed": s.seed, "samples": s.samples,
+    return {"schema": "ehajax.sweep/1", "code": _code_digest(), "spec": json.loads(spec.source), "seed": s.seed,
+            "samples": s.samples,
             "chunk": c, "gains": [{"label": g.label, **gains_json(g.gains)} for g in sources],
             "sensitivity_samples": s.sensitivity_samples, "sensitivity_step": s.sensitivity_step}
 

@@ -31,7 +31,6 @@ import dataclasses
 import hashlib
 import json
 import statistics
-import tomllib
 
 import numpy as np
 
@@ -221,15 +220,7 @@ def _quantity(section: str, key: str, v) -> Quantity:
 
 def spec_from_dict(d: dict) -> UncertaintySpec:
     """Build and check a spec from parsed TOML tables (``ValueError`` naming the bad entry)."""
-    for section, table in d.items():
-        if section not in _SECTIONS:
-            raise ValueError(f"unknown table [{section}] in the uncertainty spec (known: {', '.join(_SECTIONS)})")
-        if not isinstance(table, dict):
-            raise ValueError(f"[{section}] must be a table")
-        unknown = sorted(set(table) - set(_SECTIONS[section]))
-        if unknown:
-            raise ValueError(f"unknown key(s) in [{section}]: {', '.join(unknown)} "
-                             f"(known: {', '.join(_SECTIONS[section])})")
+    eh.check_tables(d, _SECTIONS, "uncertainty-spec")
     qs = []
     for section, nominal in _NOMINAL.items():
         table = d.get(section, {})
@@ -270,11 +261,4 @@ def spec_from_dict(d: dict) -> UncertaintySpec:
 
 def load_spec(path) -> UncertaintySpec:
     """Parse and check an uncertainty spec TOML file."""
-    try:
-        with open(path, "rb") as f:
-            d = tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"uncertainty spec not found: {path}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"invalid TOML in {path}: {e}") from None
-    return spec_from_dict(d)
+    return spec_from_dict(eh.read_toml(path, "uncertainty spec"))

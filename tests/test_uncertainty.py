@@ -51,7 +51,7 @@ def test_static_friction_is_raised_to_coulomb():
 
 
 @pytest.mark.parametrize("d, match", [
-    ({"plantt": {}}, "unknown table"),
+    ({"plantt": {}}, "unknown uncertainty-spec table"),
     ({"plant": {"mass": 3.0}}, "unknown key"),
     ({"plant": {"m": {"dist": "gauss", "rel": 0.1}}}, "dist must be one of"),
     ({"plant": {"m": {"dist": "normal", "mean": 24}}}, "needs"),

@@ -20,7 +20,9 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/eha reproduce --out results/paper
 	$(BIN)/eha tune --out results/tuned
-	$(BIN)/eha sweep --gains results/tuned/gains.json paper --samples 2000 --out results/sweep --fresh
+	$(BIN)/eha tune --delay 1 --out results/tuned_delay1
+	$(BIN)/eha sweep --gains results/tuned/gains.json results/tuned_delay1/gains.json paper \
+		--samples 2000 --out results/sweep --fresh
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -158,6 +158,19 @@ def test_tune_writes_table_validation_and_figures(tiny_table):
         assert (tiny_table / f).stat().st_size > 100
 
 
+def test_tune_with_a_computation_delay_trains_and_validates_with_it(tiny_table, tmp_path):
+    rc = main(["tune", "--method", "cem", "--iters", "2", "--segments", "1", "--segment-length", "0.02",
+               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--delay", "1",
+               "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    prov = load(tmp_path / "gains.json")["provenance"]
+    assert prov["train"]["delay_samples"] == 1 and prov["heldout"]["delay_samples"] == 1
+    assert "a computation delay of 1 controller sample" in (tmp_path / "validation.md").read_text()
+    paper = [json.loads((d / "validation.json").read_text())[0]["results"]["paper placed (sign)"]["rms_mean"]
+             for d in (tiny_table, tmp_path)]
+    assert paper[1] != paper[0]  # the same held-out cases, run with the delay
+
+
 def test_gains_json_round_trips(tiny_table):
     text = (tiny_table / "gains.json").read_text()
     d = load(tiny_table / "gains.json")
@@ -214,9 +227,13 @@ class _Bowl:
 
     space = Space("eigs")
     centre = jnp.log(jnp.array([50.0, 60.0, 70.0, 200.0, 1e8]))
+    scenarios = None
 
     def __call__(self, theta, phi):
         return jnp.sum((theta - self.centre) ** 2)
+
+    def of_scenarios(self, theta, phi, scenarios):
+        return self(theta, phi)
 
 
 def test_adam_early_stop_keeps_the_best_validated_theta():

@@ -96,7 +96,7 @@ def forward_table(quick: bool, progress) -> list[dict]:
 def _tuning_objective(cfg):
     """``eha tune``'s objective (eigenvalue space, penalised cost, mean) with the scenarios as an
     argument, so a sharded batch stays sharded inside the compiled program."""
-    return lambda theta, phi, sc: Objective(Space("eigs"), sc, cfg)(theta, phi)
+    return Objective(Space("eigs"), _scenarios(1, jnp.float32), cfg).of_scenarios
 
 
 def gradient_table(quick: bool, progress, B: int = 256) -> dict:

@@ -132,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
                         "rev = reverse mode with checkpointing")
     t.add_argument("--dt", type=float, default=5e-5, help="training plant step [s] (default 5e-5)")
     t.add_argument("--heldout-segments", type=int, default=10, help="held-out Chen segments (each on x, y, z)")
+    t.add_argument("--delay", type=int, default=0, metavar="N",
+                   help="computation delay of the controller in samples, in training and validation (default 0)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", default="results/tuned", help="output folder (default results/tuned)")
     t.add_argument("--config", metavar="F", help="TOML config for plant/friction/reference parameters")
@@ -308,7 +310,7 @@ def _tune(a) -> int:
                      M_range=tuple(a.M_range), n_M=a.n_M, schedule=schedule, objective=a.objective, seed=a.seed,
                      space=a.space, complex_pair=a.complex_pair, phi_stages=tuple(a.phi_stages),
                      population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
-                     heldout_segments=a.heldout_segments)
+                     heldout_segments=a.heldout_segments, delay=a.delay)
     import ehajax as eh
 
     setup = eh.config_from_dict(d)

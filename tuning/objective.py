@@ -21,7 +21,7 @@ import numpy as np
 
 import ehajax as eh
 
-__all__ = ["Weights", "scenario_set", "costs", "aggregate_costs", "Objective", "AGGREGATES"]
+__all__ = ["Weights", "scenario_set", "costs", "aggregate_costs", "Objective", "spread", "AGGREGATES"]
 
 AGGREGATES = ("mean", "cvar", "max")
 
@@ -127,8 +127,20 @@ class Objective:
         J = costs(m, self.config, self.weights).reshape(pop + (self.n,))
         return J, jax.tree_util.tree_map(lambda a: a.reshape(pop + (self.n,)), m)
 
+    def of_scenarios(self, theta, phi, scenarios):
+        """``self(θ, φ)`` on another batch: jit this with the batch as an argument, so a
+        sharded batch stays sharded (captured by a closure, it would be a constant on one device)."""
+        return dataclasses.replace(self, scenarios=scenarios)(theta, phi)
+
     def __call__(self, theta, phi):
         J, _ = self.per_scenario(theta, phi)
         if jnp.ndim(J) == 1:
             return aggregate_costs(J, self.kind)
         return jax.vmap(lambda j: aggregate_costs(j, self.kind))(J.reshape(-1, self.n)).reshape(J.shape[:-1])
+
+
+def spread(scenarios: eh.Scenario) -> eh.Scenario:
+    """The batch sharded over every device when it splits evenly, else unchanged (padding
+    would count the repeated scenario twice in a mean)."""
+    n_dev, n = jax.device_count(), int(scenarios.chen0.shape[0])
+    return eh.shard_batch(scenarios) if n_dev > 1 and n % n_dev == 0 else scenarios

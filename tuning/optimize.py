@@ -51,7 +51,7 @@ def adam(objective, theta0, phi_stages, iters: int, lr: float = 0.05, clip: floa
     ``validate(θ, φ) -> float`` (optional) is checked every ``val_every`` iterations; a stage
     stops early after ``patience`` checks without improvement and the best validated θ is kept.
     """
-    vg = grad_fn(objective, grad_mode)
+    vg = grad_fn(objective.of_scenarios, grad_mode)
     space = objective.space
     theta = jnp.asarray(theta0, jnp.float32)
     history = []
@@ -64,7 +64,7 @@ def adam(objective, theta0, phi_stages, iters: int, lr: float = 0.05, clip: floa
         best_theta, best_val, bad = theta, np.inf, 0  # best is re-judged at each φ
         for k in range(per_stage):
             t0 = time.perf_counter()
-            val, g = vg(theta, phi)
+            val, g = vg(theta, phi, objective.scenarios)
             if not np.isfinite(float(val)) or not np.all(np.isfinite(np.asarray(g))):
                 _record(history, log, {"iter": it, "method": "adam", "stage": stage, "phi": float(phi),
                                        "objective": float(val), "stopped": "non-finite objective or gradient"})
@@ -102,12 +102,12 @@ def cem(objective, theta0, phi: float, generations: int, population: int = 32, e
     """Cross-entropy method: diagonal Gaussian in θ, refit to the elite fraction each generation.
 
     Every generation is one call of the jitted objective on the whole population (P·B
-    scenarios in one batch).  Deterministic for a fixed seed (NumPy generator).  Diverged
+    scenarios in one batch, sharded like ``objective.scenarios``).  Deterministic for a fixed seed (NumPy generator).  Diverged
     candidates count with infinite cost.
     """
     space = objective.space
     rng = np.random.default_rng(seed)
-    f = jax.jit(lambda th: objective(th, phi))
+    f = jax.jit(lambda th, sc: objective.of_scenarios(th, phi, sc))
     mean = np.asarray(theta0, np.float64)
     std = np.full_like(mean, sigma0)
     lo, hi = space.lower, space.upper
@@ -118,7 +118,7 @@ def cem(objective, theta0, phi: float, generations: int, population: int = 32, e
         t0 = time.perf_counter()
         pop = np.clip(mean + std * rng.standard_normal((population, mean.size)), lo, hi)
         pop[0] = np.clip(mean, lo, hi)  # keep the current mean in the race
-        vals = np.asarray(f(jnp.asarray(pop, jnp.float32)), np.float64)
+        vals = np.asarray(f(jnp.asarray(pop, jnp.float32), objective.scenarios), np.float64)
         vals = np.where(np.isfinite(vals), vals, np.inf)
         order = np.argsort(vals, kind="stable")
         el = pop[order[:n_elite]]

@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import itertools
 import json
 import math
 import os
@@ -294,12 +295,11 @@ def summarise(spec, sources, draws, results: dict, n: int, worst: int = 5) -> di
             "rms_rank_correlation": {p: rank_correlation(draws[p][:n][ok], rms[ok]) for p in names},
             "sensitivity": sens,
         }
-    base = sources[0].label
     comparison = {}
-    for j, src in enumerate(sources[1:], 1):
-        a, b = results["t0_rms_mm"], results[f"t{j}_rms_mm"]
-        ok = ~(results["t0_diverged"].astype(bool) | results[f"t{j}_diverged"].astype(bool))
-        comparison[f"{src.label} vs {base}"] = {
+    for i, j in itertools.combinations(range(len(sources)), 2):  # every pair, on the same samples
+        a, b = results[f"t{i}_rms_mm"], results[f"t{j}_rms_mm"]
+        ok = ~(results[f"t{i}_diverged"].astype(bool) | results[f"t{j}_diverged"].astype(bool))
+        comparison[f"{sources[j].label} vs {sources[i].label}"] = {
             "n_both_finite": int(ok.sum()),
             "fraction_better": float((b[ok] < a[ok]).mean()) if ok.any() else None,
             "median_rms_ratio": float(np.median(b[ok] / a[ok])) if ok.any() else None,

@@ -28,7 +28,7 @@ import numpy as np
 import ehajax as eh
 
 from .io import atomic_write_json, atomic_write_text
-from .objective import Objective, Weights, aggregate_costs, costs, scenario_set
+from .objective import Objective, Weights, aggregate_costs, costs, scenario_set, spread
 from .optimize import adam, cem
 from .space import Space
 from .table import dumps_json, row_from_gains, to_csv
@@ -62,6 +62,7 @@ class TuneSettings:
     heldout_n_M: int = 4
     heldout_T: float = 1.0
     val_segments: int = 2
+    delay: int = 0
     weights: Weights = Weights()
 
     def __post_init__(self):
@@ -81,11 +82,14 @@ class TuneSettings:
             raise ValueError("phi stages must be > 0")
         if self.segment_length <= 0 or self.heldout_T <= 0:
             raise ValueError("segment lengths must be > 0")
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"--delay must be an integer >= 0 (controller samples), got {self.delay!r}")
 
 
-def validation_config(T: float = 1.0) -> eh.SimConfig:
-    """The held-out setting: 10 kHz ZOH over 1e-5 s RK4 steps, hard friction, ±10 mA."""
-    return eh.SimConfig(T=T, dt=1e-5, control_every=10, friction="hard", u_max=0.01)
+def validation_config(T: float = 1.0, delay: int = 0) -> eh.SimConfig:
+    """The held-out setting: 10 kHz ZOH over 1e-5 s RK4 steps, hard friction, ±10 mA, and a
+    computation delay of ``delay`` controller samples."""
+    return eh.SimConfig(T=T, dt=1e-5, control_every=10, friction="hard", u_max=0.01, delay=delay)
 
 
 def heldout_M(lo: float, hi: float, n: int, seed: int, avoid) -> np.ndarray:
@@ -148,9 +152,9 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     space = Space(s.space, s.complex_pair, plant)
     every = eh.SimConfig.control_every_for(s.control_rate, s.dt)
     train_cfg = eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction="smooth", u_max=s.u_max,
-                             checkpoint=s.grad_mode == "rev")
+                             checkpoint=s.grad_mode == "rev", delay=s.delay)
     eval_cfg = dataclasses.replace(train_cfg, checkpoint=False)  # training setting, no gradient
-    hard_cfg = dataclasses.replace(validation_config(s.heldout_T), u_max=s.u_max)
+    hard_cfg = dataclasses.replace(validation_config(s.heldout_T, s.delay), u_max=s.u_max)
     log_path = out / "tune_log.jsonl"
     log_f = open(log_path, "w")
     history_all = []
@@ -170,9 +174,10 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         ho_M = heldout_M(lo, hi, s.heldout_n_M, s.seed + ci, cond["train_M"])
         held, held_info = scenario_set(s.heldout_segments, s.seed, "heldout", ho_M, plant=plant, friction=friction,
                                        chen=chen)
-        obj = Objective(space, train, train_cfg, s.weights, s.objective)
-        val_obj = Objective(space, val, eval_cfg, s.weights, s.objective)
-        val_fn = jax.jit(val_obj.__call__)
+        obj = Objective(space, spread(train), train_cfg, s.weights, s.objective)
+        val_obj = Objective(space, spread(val), eval_cfg, s.weights, s.objective)
+        val_jit = jax.jit(val_obj.of_scenarios)
+        val_fn = lambda th, phi: val_jit(th, phi, val_obj.scenarios)  # noqa: E731
         say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {obj.n} training scenarios ({s.segments} segments x 3 axes x "
             f"{len(cond['train_M'])} M), {len(held_info['M'])} held-out, method {s.method}")
 
@@ -222,9 +227,11 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
 
     provenance = {
         "plant": dataclasses.asdict(plant), "friction": dataclasses.asdict(friction), "chen": dataclasses.asdict(chen),
-        "train": {"dt": s.dt, "control_rate_hz": s.control_rate, "friction": "smooth", "law": "tanh",
+        "train": {"dt": s.dt, "control_rate_hz": s.control_rate, "delay_samples": s.delay, "friction": "smooth",
+                  "law": "tanh",
                   "segment_length_s": s.segment_length, "segments": s.segments, "seed": s.seed},
         "heldout": {"dt": hard_cfg.dt, "control_rate_hz": 1.0 / (hard_cfg.dt * hard_cfg.control_every),
+                    "delay_samples": s.delay,
                     "friction": "hard", "law": "sign", "T_s": s.heldout_T, "segments": s.heldout_segments,
                     "seed": s.seed},
         "u_max": s.u_max, "settings": {k: v for k, v in dataclasses.asdict(s).items() if k != "weights"},
@@ -237,15 +244,16 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     atomic_write_text(out / "gains.json", text)
     atomic_write_text(out / "gains.csv", to_csv(table))
     atomic_write_json(out / "validation.json", validation)
-    atomic_write_text(out / "validation.md", _validation_md(validation))
+    atomic_write_text(out / "validation.md", _validation_md(validation, s.delay))
     _figures(out, history_all, validation, runs, hard_cfg)
     return {"table": table, "validation": validation, "wall_s": time.perf_counter() - t_start}
 
 
-def _validation_md(validation) -> str:
+def _validation_md(validation, delay: int = 0) -> str:
     lines = ["# Held-out validation", "",
-             "Hard sign law unless noted, hard friction, 10 kHz ZOH over 1e-5 s RK4 steps, ±10 mA, 1 s segments on "
-             "x, y, z; held-out Chen starts and M values (none used in training). RMS error in mm.", ""]
+             "Hard sign law unless noted, hard friction, 10 kHz ZOH over 1e-5 s RK4 steps, ±10 mA, "
+             f"{f'a computation delay of {delay} controller sample(s)' if delay else 'no computation delay'}, "
+             "1 s segments on x, y, z; held-out Chen starts and M values (none used in training). RMS error in mm.", ""]
     for v in validation:
         lines += [f"## Condition {v['condition']}: M in [{v['M'][0]:g}, {v['M'][1]:g}] N "
                   f"(held-out M: {', '.join(f'{m:.1f}' for m in v['heldout_M'])})", "",

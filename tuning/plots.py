@@ -86,7 +86,7 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
             x = draws[p][:n]
             for j, s in enumerate(sources):
                 ok = ~div[j]
-                a.scatter(x[ok], rms[j][ok], s=3, alpha=0.4, color=colors[j % 10], label=s.label, rasterized=True)
+                a.scatter(x[ok], rms[j][ok], s=2, alpha=0.35, lw=0, color=colors[j % 10], label=s.label)
                 if div[j].any():
                     top = max(float(np.max(rms[j][ok])) if ok.any() else thr, thr) * 2
                     a.scatter(x[div[j]], np.full(int(div[j].sum()), top), marker="x", color=colors[j % 10], s=12)
@@ -102,7 +102,7 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
         fig.suptitle("RMS error against each uncertain value (× at the top: diverged; dashed: failure threshold)",
                      fontsize=10)
         fig.tight_layout()
-        atomic_savefig(fig, out / "error_vs_params.png", dpi=100)
+        atomic_savefig(fig, out / "error_vs_params.png", dpi=80)
         plt.close(fig)
 
     if len(names) >= 2:

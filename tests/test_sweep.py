@@ -221,3 +221,12 @@ def test_chunks_are_sized_from_xla_memory_when_not_given(spec, tmp_path):
     assert sizing["fits_samples"] > 6 and run["chunk"] == 6  # everything fits: one chunk of all samples
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["tables"]["paper"]["sensitivity"] is None and s["comparison"] == {}
+
+
+def test_distributed_without_a_cluster_is_a_clear_error(tmp_path):
+    e = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    for k in ("SLURM_JOB_ID", "SLURM_NTASKS", "OMPI_MCA_orte_hnp_uri"):
+        e.pop(k, None)
+    r = subprocess.run([sys.executable, "-m", "tuning.cli", "sweep", "--gains", "paper", "--distributed",
+                        "--samples", "4", "--out", str(tmp_path)], env=e, capture_output=True, text=True)
+    assert r.returncode == 2 and "--distributed found no cluster to join" in r.stderr

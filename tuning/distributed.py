@@ -43,7 +43,11 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         if n is not None or i is not None:
             raise ValueError("--num-processes/--process-id need --coordinator (or $EHAJAX_COORDINATOR)")
         if auto:
-            jax.distributed.initialize()
+            try:
+                jax.distributed.initialize()
+            except (ValueError, RuntimeError) as e:
+                raise ValueError(f"--distributed found no cluster to join ({e}); on one machine give "
+                                 "--coordinator, --num-processes and --process-id") from None
         return
     if n is None or i is None:
         raise ValueError("--coordinator needs --num-processes and --process-id (or their EHAJAX_* variables)")

@@ -380,6 +380,7 @@ def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = F
     chen0 = eh.sample_segments(spec.segments, seed=settings.seed, split="sweep")
     runner = _Runner(spec, sources, settings, draws, chen0, mesh)
     c, sizing = _chunk_size(runner, settings, n_dev)
+    c = int(dist.broadcast(np.array(c)))  # hosts may differ in memory: every process uses process 0's size
     n_chunks = math.ceil(settings.samples / c)
     chunks = out / "chunks"
     manifest = _manifest(spec, sources, settings, c)

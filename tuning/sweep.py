@@ -37,6 +37,7 @@ import ehajax as eh
 from . import distributed as dist
 from .io import atomic_save_npz, atomic_write_json, atomic_write_text
 from .table import gains_from_row, gains_json, load
+from .uncertainty import scenario_fields
 
 __all__ = ["GainSource", "resolve_gains", "SweepSettings", "run_sweep", "chunk_scenarios", "per_sample",
            "summarise", "rank_correlation", "BUILTIN_GAINS", "SAMPLE_METRICS", "SENS_GAINS"]
@@ -44,8 +45,6 @@ __all__ = ["GainSource", "resolve_gains", "SweepSettings", "run_sweep", "chunk_s
 BUILTIN_GAINS = {"paper": eh.paper_placed_gains, "paper-table": eh.paper_table_gains}
 SAMPLE_METRICS = ("rms_mm", "max_err_mm", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms_mA", "u_tv_per_s")
 SENS_GAINS = ("k0", "k1", "k2", "k3", "k4")
-_PLANT = ("m", "ks", "bd", "alpha", "beta", "gamma", "Ps", "an", "bn", "cn", "M")
-_DIST = ("step", "step_time", "sine", "freq", "phase")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,23 +111,13 @@ def chunk_scenarios(draws: dict, idx: np.ndarray, chen0: np.ndarray, seed: int, 
     """The batched scenario of samples ``idx`` (C,) × segments (S, 3): C·S trajectories, sample-major.
 
     Disturbance and noise are left out (``None``) when the spec fixes them at zero, so a
-    sweep without them runs the plain loop.
+    sweep without them runs the plain loop.  Noise key of sample i, segment j: [seed, i·S + j].
     """
     S = len(chen0)
     rep, seg = np.repeat(idx, S), np.tile(np.arange(S), len(idx))
-    col = lambda name: np.asarray(draws[name][rep], dtype)  # noqa: E731
-    plant = eh.PlantParams(**{k: col(f"plant.{k}") for k in _PLANT})
-    friction = eh.FrictionParams(Fc=col("friction.Fc"), Fs=col("friction.Fs"), vs=col("friction.vs"))
-    disturbance = None
-    if any(np.any(draws[f"disturbance.{k}"] != 0) for k in ("step", "sine")):
-        disturbance = eh.Disturbance(**{k: col(f"disturbance.{k}") for k in _DIST})
-    noise = None
-    sigma = np.stack([draws[f"noise.x{i}"] for i in range(1, 5)], -1)
-    if np.any(sigma != 0):
-        key = np.stack([np.full(rep.shape, seed % 2**32), rep * S + seg], -1).astype(np.uint32)
-        noise = eh.MeasurementNoise(sigma=np.asarray(sigma[rep], dtype), key=key)
-    return eh.Scenario(chen0=np.asarray(chen0[seg], dtype), axis=(seg % 3).astype(np.int32), plant=plant,
-                       friction=friction, model=eh.PlantParams(), disturbance=disturbance, noise=noise)
+    keys = np.stack([np.full(rep.shape, seed % 2**32), rep * S + seg], -1)
+    return eh.Scenario(chen0=np.asarray(chen0[seg], dtype), axis=(seg % 3).astype(np.int32),
+                       **scenario_fields(draws, rep, keys, dtype))
 
 
 def per_sample(m: dict, n_seg: int, T: float) -> dict:

@@ -36,7 +36,8 @@ import numpy as np
 
 import ehajax as eh
 
-__all__ = ["Quantity", "Digital", "UncertaintySpec", "load_spec", "spec_from_dict", "unit_samples", "METHODS"]
+__all__ = ["Quantity", "Digital", "UncertaintySpec", "load_spec", "spec_from_dict", "unit_samples", "scenario_fields",
+           "METHODS"]
 
 METHODS = ("lhs", "random")
 DISTS = ("uniform", "normal", "lognormal")
@@ -262,3 +263,31 @@ def spec_from_dict(d: dict) -> UncertaintySpec:
 def load_spec(path) -> UncertaintySpec:
     """Parse and check an uncertainty spec TOML file."""
     return spec_from_dict(eh.read_toml(path, "uncertainty spec"))
+
+
+_PLANT = tuple(_NOMINAL["plant"])
+
+
+def scenario_fields(draws: dict, rows: np.ndarray, keys: np.ndarray, dtype=np.float32, M=None) -> dict:
+    """``ehajax.Scenario`` fields for the draws ``rows`` (n,): ``plant``, ``friction``,
+    ``disturbance`` and ``noise`` (each ``None`` when the spec fixes it at zero), and ``model``
+    (the nominal plant the controller keeps).
+
+    Args:
+        keys: noise key data, shape (n, 2) uint32 (one independent stream per scenario).
+        M: constant disturbance per scenario (n,) instead of the drawn ``plant.M``.
+    """
+    col = lambda name: np.asarray(draws[name][rows], dtype)  # noqa: E731
+    plant = {k: col(f"plant.{k}") for k in _PLANT}
+    if M is not None:
+        plant["M"] = np.asarray(M, dtype)
+    disturbance = None
+    if any(np.any(draws[f"disturbance.{k}"] != 0) for k in ("step", "sine")):
+        disturbance = eh.Disturbance(**{k: col(f"disturbance.{k}") for k in _NOMINAL["disturbance"]})
+    noise = None
+    sigma = np.stack([draws[f"noise.x{i}"] for i in range(1, 5)], -1)
+    if np.any(sigma != 0):
+        noise = eh.MeasurementNoise(sigma=np.asarray(sigma[rows], dtype), key=np.asarray(keys, np.uint32))
+    return {"plant": eh.PlantParams(**plant),
+            "friction": eh.FrictionParams(Fc=col("friction.Fc"), Fs=col("friction.Fs"), vs=col("friction.vs")),
+            "model": eh.PlantParams(), "disturbance": disturbance, "noise": noise}

@@ -52,13 +52,14 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
     map, paired comparison, sensitivities.  Diverged samples are drawn apart, never as numbers."""
     from pathlib import Path
 
-    from .sweep import SENS_GAINS
+    from .sweep import SENS_GAINS, failed
 
     out = Path(out)
     names = spec.uncertain
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     rms = [results[f"t{j}_rms_mm"] for j in range(len(sources))]
     div = [results[f"t{j}_diverged"].astype(bool) for j in range(len(sources))]
+    fails = [failed(spec, results, j) for j in range(len(sources))]
     thr = spec.failure_rms_mm
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -111,14 +112,14 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
             ok = ~div[j]
             corr = [abs(_rank(draws[p][:n][ok], rms[j][ok])) for p in names]
             px, py = (names[i] for i in np.argsort(corr)[::-1][:2])
-            fail = ok & (rms[j] > thr)
+            fail = fails[j] & ok
             x, y = draws[px][:n], draws[py][:n]
             a.scatter(x[ok & ~fail], y[ok & ~fail], s=5, color="tab:green", alpha=0.5, label="ok", rasterized=True)
             a.scatter(x[fail], y[fail], s=7, color="tab:red", alpha=0.7, label=f"RMS > {thr:g} mm", rasterized=True)
             a.scatter(x[div[j]], y[div[j]], s=14, marker="x", color="k", label="diverged")
             a.set_xlabel(px)
             a.set_ylabel(py)
-            a.set_title(f"{s.label}: failure rate {100 * (fail | div[j]).mean():.1f} %", fontsize=10)
+            a.set_title(f"{s.label}: failure rate {100 * fails[j].mean():.1f} %", fontsize=10)
             a.legend(fontsize=7)
             a.grid(alpha=0.3)
         fig.suptitle("Failure map over the two values most rank-correlated with RMS error", fontsize=10)
@@ -153,7 +154,7 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
         v = rms[j][ok]
         vals = [v.mean(), np.percentile(v, 95), np.percentile(v, 99), v.max()] if v.size else [0] * 4
         a.bar(np.arange(4) + j * w, vals, w, color=colors[j % 10],
-              label=f"{s.label}: failure {100 * ((rms[j] > thr) | div[j]).mean():.1f} %")
+              label=f"{s.label}: failure {100 * fails[j].mean():.1f} %")
     a.set_xticks(np.arange(4) + 0.4 - w / 2, keys)
     a.set_yscale("log")
     a.set_ylabel("RMS error [mm]")

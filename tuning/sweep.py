@@ -40,7 +40,7 @@ from .table import gains_from_row, gains_json, load
 from .uncertainty import scenario_fields
 
 __all__ = ["GainSource", "resolve_gains", "SweepSettings", "run_sweep", "chunk_scenarios", "per_sample",
-           "summarise", "rank_correlation", "BUILTIN_GAINS", "SAMPLE_METRICS", "SENS_GAINS"]
+           "summarise", "failed", "rank_correlation", "BUILTIN_GAINS", "SAMPLE_METRICS", "SENS_GAINS"]
 
 BUILTIN_GAINS = {"paper": eh.paper_placed_gains, "paper-table": eh.paper_table_gains}
 SAMPLE_METRICS = ("rms_mm", "max_err_mm", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms_mA", "u_tv_per_s")
@@ -132,6 +132,11 @@ def per_sample(m: dict, n_seg: int, T: float) -> dict:
         "u_rms_mA": 1e3 * np.sqrt((r("u_rms") ** 2).mean(1)),
         "u_tv_per_s": r("u_tv").sum(1) / (n_seg * T),
     }
+
+
+def failed(spec, results: dict, j: int) -> np.ndarray:
+    """Per-sample failure of table ``j``: diverged, or RMS above ``[failure] rms_mm``."""
+    return results[f"t{j}_diverged"].astype(bool) | (results[f"t{j}_rms_mm"] > spec.failure_rms_mm)
 
 
 def _scaled(g: eh.Gains, name: str, factor: float) -> eh.Gains:
@@ -255,7 +260,7 @@ def summarise(spec, sources, draws, results: dict, n: int, worst: int = 5) -> di
         div = r["diverged"].astype(bool)
         ok = ~div
         rms = r["rms_mm"]
-        failed = div | (rms > spec.failure_rms_mm)
+        fail = failed(spec, results, j)
         order = np.argsort(np.where(ok, rms, -np.inf))[::-1][: min(worst, int(ok.sum()))]
         el = results[f"t{j}_elasticity"]
         have = np.isfinite(el).all(1)
@@ -275,7 +280,7 @@ def summarise(spec, sources, draws, results: dict, n: int, worst: int = 5) -> di
         tables[src.label] = {
             "origin": src.origin, "gains": gains_json(src.gains),
             "n": int(n), "n_diverged": int(div.sum()), "diverged_rate": float(div.mean()),
-            "n_failed": int(failed.sum()), "failure_rate": float(failed.mean()),
+            "n_failed": int(fail.sum()), "failure_rate": float(fail.mean()),
             "rms_mm": _stats(rms[ok]), "max_err_mm": _stats(r["max_err_mm"][ok]),
             "frac_u_limit_mean": float(r["frac_u_limit"][ok].mean()) if ok.any() else None,
             "max_x3_over_Ps_worst": float(r["max_x3_over_Ps"][ok].max()) if ok.any() else None,
@@ -317,12 +322,12 @@ def _csv(spec, sources, draws, results, n) -> str:
     for j, src in enumerate(sources):
         r = {k: results[f"t{j}_{k}"] for k in SAMPLE_METRICS}
         el = results[f"t{j}_elasticity"]
+        fail = failed(spec, results, j)
         for i in range(n):
             div = bool(r["diverged"][i])
             mets = ["" if div and k != "diverged" else int(div) if k == "diverged" else f"{r[k][i]:.6g}"
                     for k in SAMPLE_METRICS]
-            failed = int(div or r["rms_mm"][i] > spec.failure_rms_mm)
-            w.writerow([i, src.label, *(f"{draws[p][i]:.6g}" for p in names), *mets, failed,
+            w.writerow([i, src.label, *(f"{draws[p][i]:.6g}" for p in names), *mets, int(fail[i]),
                         *("" if not np.isfinite(v) else f"{v:.4g}" for v in el[i])])
     return buf.getvalue()
 

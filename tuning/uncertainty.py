@@ -228,30 +228,31 @@ def spec_from_dict(d: dict) -> UncertaintySpec:
         for key in nominal:
             default = _DEFAULT.get(section, nominal)[key]
             qs.append(_quantity(section, key, table[key]) if key in table else Quantity(f"{section}.{key}", None, default))
-    method = d.get("sampling", {}).get("method", "lhs")
+    default, base = UncertaintySpec(()), Digital()  # every default lives in the dataclasses
+    method = d.get("sampling", {}).get("method", default.method)
     if method not in METHODS:
         raise ValueError(f"[sampling] method must be one of {METHODS}, got {method!r}")
     ref = d.get("reference", {})
-    segments = ref.get("segments", 3)
+    segments = ref.get("segments", default.segments)
     if isinstance(segments, bool) or not isinstance(segments, int) or segments < 1:
         raise ValueError(f"[reference] segments must be an integer >= 1, got {segments!r}")
-    length = _number("[reference] length", ref.get("length", 1.0))
+    length = _number("[reference] length", ref.get("length", default.length))
     dig = dict(d.get("digital", {}))
-    u_max = dig.pop("u_max", 0.01)
+    u_max = dig.pop("u_max", base.u_max)
     if u_max is False:
         u_max = None
     elif u_max is not None:
         u_max = _number("[digital] u_max", u_max)
-    delay = dig.pop("delay", 1)
+    delay = dig.pop("delay", base.delay)
     if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
         raise ValueError(f"[digital] delay must be an integer >= 0 (controller samples), got {delay!r}")
-    friction = dig.pop("friction", "hard")
+    friction = dig.pop("friction", base.friction)
     if friction not in eh.FRICTION_MODES:
         raise ValueError(f"[digital] friction must be one of {eh.FRICTION_MODES}, got {friction!r}")
-    digital = Digital(rate_hz=_number("[digital] rate_hz", dig.get("rate_hz", 1e4)), delay=delay, u_max=u_max,
-                      dt=_number("[digital] dt", dig.get("dt", 1e-5)), friction=friction)
+    digital = Digital(rate_hz=_number("[digital] rate_hz", dig.get("rate_hz", base.rate_hz)), delay=delay, u_max=u_max,
+                      dt=_number("[digital] dt", dig.get("dt", base.dt)), friction=friction)
     digital.sim_config(length)  # checks the rate, dt and length fit together
-    rms_mm = _number("[failure] rms_mm", d.get("failure", {}).get("rms_mm", 1.0))
+    rms_mm = _number("[failure] rms_mm", d.get("failure", {}).get("rms_mm", default.failure_rms_mm))
     if rms_mm <= 0:
         raise ValueError(f"[failure] rms_mm must be > 0, got {rms_mm}")
     spec = UncertaintySpec(tuple(qs), method, segments, length, digital, rms_mm,
@@ -268,19 +269,16 @@ def load_spec(path) -> UncertaintySpec:
 _PLANT = tuple(_NOMINAL["plant"])
 
 
-def scenario_fields(draws: dict, rows: np.ndarray, keys: np.ndarray, dtype=np.float32, M=None) -> dict:
+def scenario_fields(draws: dict, rows: np.ndarray, keys: np.ndarray, dtype=np.float32) -> dict:
     """``ehajax.Scenario`` fields for the draws ``rows`` (n,): ``plant``, ``friction``,
     ``disturbance`` and ``noise`` (each ``None`` when the spec fixes it at zero), and ``model``
     (the nominal plant the controller keeps).
 
     Args:
         keys: noise key data, shape (n, 2) uint32 (one independent stream per scenario).
-        M: constant disturbance per scenario (n,) instead of the drawn ``plant.M``.
     """
     col = lambda name: np.asarray(draws[name][rows], dtype)  # noqa: E731
     plant = {k: col(f"plant.{k}") for k in _PLANT}
-    if M is not None:
-        plant["M"] = np.asarray(M, dtype)
     disturbance = None
     if any(np.any(draws[f"disturbance.{k}"] != 0) for k in ("step", "sine")):
         disturbance = eh.Disturbance(**{k: col(f"disturbance.{k}") for k in _NOMINAL["disturbance"]})

@@ -21,8 +21,9 @@ run: $(STAMP)
 	$(BIN)/eha reproduce --out results/paper
 	$(BIN)/eha tune --out results/tuned
 	$(BIN)/eha tune --delay 1 --out results/tuned_delay1
-	$(BIN)/eha sweep --gains results/tuned/gains.json results/tuned_delay1/gains.json paper \
-		--samples 2000 --out results/sweep --fresh
+	# gains.json#2 is the 0.5 A/s row: rows run from the loosest budget (inf = sign law, 2, 0.5, 0.1)
+	$(BIN)/eha sweep --gains results/tuned/gains.json results/tuned/gains.json#2 results/tuned_delay1/gains.json \
+		results/tuned_delay1/gains.json#2 paper --samples 2000 --out results/sweep --fresh
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -7,6 +7,7 @@ Data path: parameters → reference → plant → controller → closed loop →
 
 from .config import PRECISIONS, Setup, check_tables, config_from_dict, load_config, read_toml
 from .controller import b4_bar, block_states, control, d3_bar, f3_bar, switch
+from .diagnostics import SMOOTH_GROWTH, tangent_growth
 from .disturbance import Disturbance
 from .gains import (
     PAPER_EIGS,

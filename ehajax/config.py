@@ -5,7 +5,7 @@ A config file has up to five tables; every key is optional and defaults to the p
     [plant]       # PlantParams fields: m, ks, bd, Ps, area, alpha, beta, gamma, an, bn, cn, tau, Ka, M
     [friction]    # FrictionParams fields: Fc, Fs, vs, dv, v_smooth
     [reference]   # axis = "x"|"y"|"z", chen_start = [x, y, z], a, b, c, scale
-    [controller]  # eigs = [l1, l2, l3]  or  k0, k1, k2;  k3, k4, phi, switch
+    [controller]  # eigs = [l1, l2, l3]  or  k0, k1, k2;  k3, k4, phi, switch, branch
     [sim]         # T, dt, control_rate (Hz), friction = "off"|"hard"|"smooth", u_max, precision
 
 Unknown tables or keys raise ``ValueError`` naming them, so a typo never passes silently.
@@ -33,7 +33,7 @@ _KEYS = {
     "plant": _PLANT,
     "friction": _FRICTION,
     "reference": ("axis", "chen_start") + _CHEN,
-    "controller": ("eigs", "k0", "k1", "k2", "k3", "k4", "phi", "switch"),
+    "controller": ("eigs", "k0", "k1", "k2", "k3", "k4", "phi", "switch", "branch"),
     "sim": ("T", "dt", "control_rate", "friction", "u_max", "precision", "record_every"),
 }
 
@@ -92,6 +92,8 @@ def config_from_dict(d: dict) -> Setup:
     c = dict(get("controller"))
     extra = {k: _float("controller", k, c.pop(k)) for k in ("k3", "k4", "phi") if k in c}
     switch = c.pop("switch", "sign")
+    if "branch" in c:
+        extra["branch"] = _float("controller", "branch", c.pop("branch"))
     if "eigs" in c and any(k in c for k in ("k0", "k1", "k2")):
         raise ValueError("give either [controller] eigs or k0/k1/k2, not both")
     if "eigs" in c or not any(k in c for k in ("k0", "k1", "k2")):

@@ -28,6 +28,9 @@ s = z4 with the ± branch of (22) given by sgn(x4) inside b̄3, and
 
     ṡ = f̄4 + b̄4·u + d̄4,   b̄4 = b̄3·Ka/τ                   (23)
     u = −k4·b̄4⁻¹·switch(s)                                  (24)
+
+``Gains.branch`` > 0 blends the ± branch of b̄4 across x4 = 0 (see :func:`b4_bar`); z4 keeps the
+exact b̄3·x4, which is continuous.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ import jax.numpy as jnp
 
 from .gains import Gains
 from .params import PlantParams
-from .plant import flow_root
+from .plant import RADICAND_FLOOR, flow_root
 
 __all__ = ["block_states", "f3_bar", "d3_bar", "b4_bar", "switch", "control"]
 
@@ -82,9 +85,24 @@ def block_states(x, z0, ref, p: PlantParams, g: Gains):
     return jnp.stack([z0, z1, z2, z3, z4], -1)
 
 
-def b4_bar(x, p: PlantParams):
-    """b̄4± = γ·b̄2·(Ka/τ)·√(Ps ∓ x3), eq (23) [m/(s⁴·A)]."""
-    return p.gamma * p.b2 * (p.Ka / p.tau) * flow_root(x[..., 2], x[..., 3], p)
+def b4_bar(x, p: PlantParams, branch: float = 0.0):
+    """b̄4± = γ·b̄2·(Ka/τ)·√(Ps ∓ x3), eq (23) [m/(s⁴·A)].
+
+    ``branch`` [m] = 0: the paper's ± branch by sgn(x4), so b̄4 jumps by √((Ps + |x3|)/(Ps − |x3|))
+    where the spool crosses zero (1.7× at |x3| = Ps/2), and with it the current of (24).  In a
+    sampled loop that makes the trajectory discontinuous in the gains: central differences of
+    the MSE over 1 s at a tuned tanh row w.r.t. log(k4/φ) went from −0.13 (step 1e-2) to −80
+    (1e-6) to 1.1e4 (1e-8), autodiff +305.  ``branch`` > 0 blends the branches,
+    √(Ps − tanh(x4/branch)·x3): b̄4 stays between the two branch values (so (25) holds with the
+    same margin of k4) and the law is continuous; with 3e-3 m the MSE's derivative matched
+    central differences within 1.2 % for every step from 1e-8 to 1e-2.
+    """
+    x3, x4 = x[..., 2], x[..., 3]
+    if branch:
+        root = jnp.sqrt(jnp.maximum(p.Ps - jnp.tanh(x4 / branch) * x3, RADICAND_FLOOR * p.Ps))
+    else:
+        root = flow_root(x3, x4, p)
+    return p.gamma * p.b2 * (p.Ka / p.tau) * root
 
 
 def switch(s, g: Gains):
@@ -102,5 +120,5 @@ def control(x, z0, ref, p: PlantParams, g: Gains):
     Uses only x1..x4 (the design model's states), as the paper's controller does.
     """
     s = block_states(x, z0, ref, p, g)[..., 4]
-    u = -g.k4 / b4_bar(x, p) * switch(s, g)
+    u = -g.k4 / b4_bar(x, p, g.branch) * switch(s, g)
     return u, s

@@ -52,6 +52,8 @@ class Gains:
         phi: boundary-layer width of the smoothed switch [m/s³] (``tanh(s/φ)``, ``sat(s/φ)``);
             unused by ``sign``.
         switch: ``"sign"`` (the paper's discontinuous law), ``"tanh"`` or ``"sat"``.
+        branch: spool width [m] over which the ± branch of b̄4 in (24) is blended,
+            √(Ps − tanh(x4/branch)·x3); 0 = the paper's sgn(x4) (``ehajax.controller.b4_bar``).
     """
 
     k0: float = 837.0
@@ -61,6 +63,7 @@ class Gains:
     k4: float = 9.6e7
     phi: float = 1e4
     switch: str = static_field(default="sign")
+    branch: float = static_field(default=0.0)
 
     def __post_init__(self):
         for name in ("k0", "k1", "k2"):
@@ -69,10 +72,12 @@ class Gains:
             require(self, name, lambda v: v > 0, "> 0")
         if self.switch not in SWITCHES:
             raise ValueError(f"Gains.switch must be one of {SWITCHES}, got {self.switch!r}")
+        if not (isinstance(self.branch, (int, float)) and np.isfinite(self.branch) and self.branch >= 0):
+            raise ValueError(f"Gains.branch must be a number >= 0 [m], got {self.branch!r}")
 
     def replace(self, **changes) -> "Gains":
         """A copy with some fields changed (validated)."""
-        fields = {k: getattr(self, k) for k in ("k0", "k1", "k2", "k3", "k4", "phi", "switch")}
+        fields = {k: getattr(self, k) for k in ("k0", "k1", "k2", "k3", "k4", "phi", "switch", "branch")}
         return Gains(**{**fields, **changes})
 
 
@@ -105,6 +110,7 @@ def place(
     k4=9.6e7,
     phi=1e4,
     switch: str = "sign",
+    branch: float = 0.0,
 ) -> Gains:
     """Gains whose A_s (eq 18) has eigenvalues ``eigs``.
 
@@ -113,7 +119,7 @@ def place(
             of size 3.  Differentiable in JAX (real inputs).  Concrete input is checked:
             non-Hurwitz → ``ValueError``.
         plant: supplies a21 = ks/m and a22 = bd/m.
-        k3, k4, phi, switch: passed through to :class:`Gains`.
+        k3, k4, phi, switch, branch: passed through to :class:`Gains`.
 
     Returns:
         ``Gains`` with ``k0 = −λ1λ2λ3``, ``k1 = Σ_{i<j} λiλj − a21``, ``k2 = −Σλi − a22``.
@@ -133,7 +139,7 @@ def place(
     k2 = xp.real(-e1) - plant.a22
     if not traced and np.ndim(k0) == 0:
         k0, k1, k2 = float(k0), float(k1), float(k2)
-    return Gains(k0=k0, k1=k1, k2=k2, k3=k3, k4=k4, phi=phi, switch=switch)
+    return Gains(k0=k0, k1=k1, k2=k2, k3=k3, k4=k4, phi=phi, switch=switch, branch=branch)
 
 
 def closed_loop_matrix(gains: Gains, plant: PlantParams):

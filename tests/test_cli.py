@@ -27,6 +27,7 @@ def test_simulate_grad_plot_and_config(tmp_path):
     assert rc == 0
     d = json.loads(out.read_text())
     assert set(d["grad_mse"]) == {"k0", "k1", "k2", "k3", "k4", "phi"}
+    assert isinstance(d["tangent_growth_per_s"], float)
     assert d["settings"]["control_every"] == 10 and d["settings"]["u_max"] == 0.01
     assert d["settings"]["friction"] == "hard"
     assert png.stat().st_size > 10_000

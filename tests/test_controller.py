@@ -122,3 +122,23 @@ def test_control_law_eq24(switch):
     sw = {"sign": np.sign(s), "tanh": np.tanh(s / 1e4), "sat": np.clip(s / 1e4, -1, 1)}[switch]
     assert u == pytest.approx(-g.k4 / b4_bar(jnp.asarray(w), P0) * sw)
     assert s == pytest.approx(block_states(jnp.asarray(w[:4]), w[4], ref, P0, g)[4])
+
+
+def test_blended_branch_makes_the_law_continuous_at_zero_spool():
+    """With the paper's ± branch, u jumps where x4 crosses 0 (b̄4 changes branch); blended over a
+    spool width, b̄4 stays between the two branch values and u is continuous."""
+    w, _, axis = _random_states(1, 5)[0]
+    w = np.array(w)
+    w[2] = 0.5 * P0.Ps  # a loaded cylinder: the branches differ by √3
+    ref = reference_derivatives(jnp.asarray(w[5:]), axis)
+    x = lambda x4: jnp.asarray(np.r_[w[:3], x4])  # noqa: E731
+    for branch, continuous in ((0.0, False), (3e-3, True)):
+        g = G.replace(switch="tanh", phi=1e9, branch=branch)  # s/φ tiny: u linear in s, no saturation
+        u_plus, s_plus = control(x(1e-12), w[4], ref, P0, g)
+        u_minus, s_minus = control(x(-1e-12), w[4], ref, P0, g)
+        assert float(s_plus) == pytest.approx(float(s_minus), rel=1e-8)  # z4 is continuous either way
+        ratio = float(u_plus / u_minus)
+        assert ratio == pytest.approx(1.0 if continuous else np.sqrt((P0.Ps + w[2]) / (P0.Ps - w[2])), rel=1e-6)
+    lo, hi = (float(b4_bar(x(v), P0)) for v in (1.0, -1.0))  # the two branch values
+    for v in np.linspace(-0.01, 0.01, 21):
+        assert lo * (1 - 1e-12) <= float(b4_bar(x(v), P0, 3e-3)) <= hi * (1 + 1e-12)

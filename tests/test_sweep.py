@@ -196,7 +196,7 @@ def test_bad_spec_exits_2_with_one_line(tmp_path, capsys, spec_text, match):
 
 @pytest.mark.parametrize("args, match", [
     (["--gains", "nothere.json"], "No such file"),
-    (["--gains", "results/tuned/gains.json#3"], "row 3 out of range"),
+    (["--gains", "results/tuned/gains.json#99"], "row 99 out of range"),
     (["--gains", "paper", "--samples", "0"], "--samples"),
     (["--gains", "paper", "--uncertainty", "nope.toml"], "not found"),
     (["--gains", "paper", "--coordinator", "localhost:1"], "--num-processes"),

@@ -9,7 +9,7 @@ import pytest
 
 import ehajax as eh
 from tuning.objective import Objective, Weights, aggregate_costs, scenario_set
-from tuning.optimize import adam, cem
+from tuning.optimize import Smoothing, cem, descend
 from tuning.space import Space
 from tuning.tune import TuneSettings, _conditions, heldout_M
 
@@ -77,12 +77,38 @@ def test_population_call_matches_single():
     assert both == pytest.approx([float(obj(pop[0], 1e3)), float(obj(pop[1], 1e3))], rel=1e-10)
 
 
-def test_tiny_adam_run_lowers_the_objective():
+@pytest.mark.parametrize("estimator", ["pathwise", "smoothing"])
+def test_tiny_descent_lowers_the_objective(estimator):
     obj = _obj()
     th0 = obj.space.theta(eh.paper_placed_gains())
-    th, hist = adam(obj, th0, [1e3], 6, lr=0.1, progress=False)
+    th, hist = descend(obj, th0, 6, lr=0.1, estimator=estimator, phi=1e3, smoothing=Smoothing(pairs=4),
+                       progress=False)
     assert float(obj(th, 1e3)) < float(obj(th0, 1e3))
-    assert len(hist) == 6 and all("grad_norm" in h for h in hist)
+    steps = [h for h in hist if "objective" in h]
+    assert steps and all(h["estimator"] == estimator and "grad_norm" in h for h in steps)
+
+
+def test_step_acceptance_never_accepts_a_worse_step():
+    obj = _obj()
+    th0 = obj.space.theta(eh.paper_placed_gains())
+    # lr 3 in log space overshoots: without the acceptance the objective would climb
+    th, hist = descend(obj, th0, 10, lr=3.0, estimator="smoothing", phi=1e3, smoothing=Smoothing(pairs=4),
+                       progress=False)
+    vals = [h["objective"] for h in hist if "objective" in h]
+    assert all(b <= a for a, b in zip(vals, vals[1:]))
+    assert all(h["trial_objective"] <= h["objective"] for h in hist if h["accepted"])
+    assert float(obj(th, 1e3)) <= vals[0]
+
+
+def test_budget_barrier_is_infinite_above_the_budget():
+    obj = _obj(space=Space("eigs", tune_phi=True))
+    th = obj.space.theta(eh.paper_placed_gains(phi=1e5))
+    J, m = obj.per_scenario(th)
+    rate = float(np.mean(m.u_tv) / CFG.T)
+    free = float(obj(th))
+    inside = dataclasses.replace(obj, budget=2.0 * rate)
+    assert float(inside(th)) == pytest.approx(free * (1 - 0.05 * np.log(0.5)), rel=1e-9)
+    assert np.isinf(float(dataclasses.replace(obj, budget=0.5 * rate)(th)))
 
 
 def test_cem_is_deterministic_for_a_seed_and_improves():
@@ -114,7 +140,8 @@ def test_schedule_conditions_cover_buckets():
 
 
 @pytest.mark.parametrize("kw", [dict(method="bogus"), dict(method="cma"), dict(iters=0), dict(M_range=(5.0, 1.0)),
-                                dict(phi_stages=(0.0,)), dict(segment_length=-1.0)])
+                                dict(budgets=(0.0,)), dict(budgets=()), dict(estimator="x"), dict(segment_length=-1.0),
+                                dict(train_friction="off"), dict(branch=-1.0)])
 def test_settings_reject_bad_values(kw):
     with pytest.raises(ValueError):
         TuneSettings(**kw)
@@ -136,32 +163,38 @@ from tuning.table import SCHEMA, dumps_json, gains_from_row, load, row_from_gain
 def tiny_table(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
     rc = main(["tune", "--method", "hybrid", "--iters", "4", "--segments", "1", "--segment-length", "0.02",
-               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--out", str(out), "--quiet"])
+               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600",
+               "--chattering-budgets", "0.5,inf", "--warm-iters", "2", "--out", str(out), "--quiet"])
     assert rc == 0
     return out
 
 
 def test_tune_writes_table_validation_and_figures(tiny_table):
     d = load(tiny_table / "gains.json")
-    assert d["schema"] == SCHEMA and len(d["rows"]) == 2
-    for k in ("plant", "friction", "train", "heldout", "u_max", "version", "git_commit", "date"):
+    assert d["schema"] == SCHEMA and len(d["rows"]) == 4  # 2 M buckets x 2 budgets
+    for k in ("plant", "friction", "train", "heldout", "u_max", "version", "git_commit", "date", "chattering_budgets"):
         assert k in d["provenance"]
     for r in d["rows"]:
-        assert set(r["metrics"]) == {"train", "heldout_hard", "heldout_smooth"}
-        assert r["switch"] == "sign" and len(r["eigenvalues"]) == 3
+        assert set(r["metrics"]) == {"train", "heldout"} and len(r["eigenvalues"]) == 3
+        budget = r["condition"]["chattering_budget"]
+        assert r["switch"] == ("sign" if budget is None else "tanh")
+        if budget is not None:  # the budget holds on the training set
+            assert r["metrics"]["train"]["u_tv_per_s_mean"] <= budget * (1 + 1e-5)
     val = json.loads((tiny_table / "validation.json").read_text())
-    for v, r in zip(val, d["rows"]):
+    for v, r in zip(val, d["rows"][::2]):
         assert not set(v["heldout_M"]) & set(r["condition"]["train_M"])
+        assert sum(k.startswith("tuned") for k in v["results"]) == 2
     logs = [json.loads(line) for line in (tiny_table / "tune_log.jsonl").read_text().splitlines()]
     assert {row["method"] for row in logs} == {"cem", "adam"}
-    for f in ("objective.png", "heldout_hard_vs_smooth.png", "before_after.png", "validation.md", "gains.csv"):
+    assert all(r["branch"] == (0.0 if r["switch"] == "sign" else 3e-3) for r in d["rows"])
+    for f in ("objective.png", "pareto.png", "before_after.png", "validation.md", "gains.csv"):
         assert (tiny_table / f).stat().st_size > 100
 
 
 def test_tune_with_a_computation_delay_trains_and_validates_with_it(tiny_table, tmp_path):
     rc = main(["tune", "--method", "cem", "--iters", "2", "--segments", "1", "--segment-length", "0.02",
                "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--delay", "1",
-               "--out", str(tmp_path), "--quiet"])
+               "--chattering-budgets", "inf", "--out", str(tmp_path), "--quiet"])
     assert rc == 0
     prov = load(tmp_path / "gains.json")["provenance"]
     assert prov["train"]["delay_samples"] == 1 and prov["heldout"]["delay_samples"] == 1
@@ -207,7 +240,7 @@ def test_simulate_evaluates_a_table_row(tiny_table, tmp_path):
 
 @pytest.mark.parametrize("args", [
     ["tune", "--iters", "0"], ["tune", "--M-range", "5,1"], ["tune", "--method", "cma"], ["tune", "--method", "x"],
-    ["tune", "--schedule", "M=a,b"], ["tune", "--phi-stages", "0"], ["export", "missing.json", "--format", "csv"],
+    ["tune", "--schedule", "M=a,b"], ["tune", "--chattering-budgets", "0"], ["export", "missing.json", "--format", "csv"],
     ["export", "pyproject.toml", "--format", "csv"], ["simulate", "--row", "1"],
     ["simulate", "--gains", "missing.json"], ["check-grad", "--gains", "missing.json"],
 ])
@@ -228,9 +261,12 @@ class _Bowl:
     space = Space("eigs")
     centre = jnp.log(jnp.array([50.0, 60.0, 70.0, 200.0, 1e8]))
     scenarios = None
+    switch = "tanh"
+    budget = float("inf")
+    n, config = 1, CFG  # for the descent's trajectory-seconds count
 
     def __call__(self, theta, phi):
-        return jnp.sum((theta - self.centre) ** 2)
+        return jnp.sum((theta - self.centre) ** 2, -1)  # a population (P, 5) gives (P,)
 
     def of_scenarios(self, theta, phi, scenarios):
         return self(theta, phi)
@@ -240,21 +276,45 @@ def test_adam_early_stop_keeps_the_best_validated_theta():
     th0 = np.log([30.0, 31.0, 1.0, 100.0, 9.6e7])
     seen = []
 
-    def worse_after_first(theta, phi):
+    def worse_after_first(theta):
         seen.append(np.asarray(theta))
         return float(len(seen))  # the first check is the best; every later one is worse
 
-    th, hist = adam(_Bowl(), th0, [1e3], 50, lr=0.1, validate=worse_after_first, val_every=1, patience=3,
-                    progress=False)
-    assert hist[-1]["stopped"].startswith("early stop")
-    assert len(seen) == 4  # the best, then `patience` checks without improvement
+    th, hist = descend(_Bowl(), th0, 50, lr=0.1, estimator="pathwise", validate=worse_after_first, val_every=1,
+                       patience=3, progress=False)
+    assert hist[-2]["stopped"].startswith("early stop") and hist[-1]["final"]
+    assert len(seen) == 5  # the best, then `patience` checks without improvement, then the final θ
     assert np.allclose(th, seen[0])
 
 
 def test_adam_runs_on_while_validation_improves():
     th0 = np.log([30.0, 31.0, 1.0, 100.0, 9.6e7])
-    vals = iter(np.linspace(10.0, 1.0, 20))
-    th, hist = adam(_Bowl(), th0, [1e3], 20, lr=0.1, validate=lambda t, p: float(next(vals)), val_every=1,
-                    progress=False)
-    assert not any("stopped" in h for h in hist) and len(hist) == 20
+    vals = iter(np.linspace(10.0, 1.0, 21))  # 20 checks and the final one
+    th, hist = descend(_Bowl(), th0, 20, lr=0.1, estimator="pathwise", validate=lambda t: float(next(vals)),
+                       val_every=1, progress=False)
+    assert not any("stopped" in h for h in hist) and len(hist) == 21 and hist[-1]["validation_end"] == 1.0
     assert float(_Bowl()(jnp.asarray(th), 1e3)) < float(_Bowl()(jnp.asarray(th0), 1e3))
+
+
+def test_no_step_is_taken_from_a_minimum():
+    """At the bowl's minimum every trial is worse: the line search alone would still move (it
+    returns its last, shortest step), the acceptance keeps θ where it is."""
+    th0 = np.asarray(_Bowl.centre, np.float32)
+    for est in ("pathwise", "smoothing"):
+        th, hist = descend(_Bowl(), th0, 5, lr=0.5, estimator=est, progress=False)
+        assert float(_Bowl()(jnp.asarray(th), None)) <= float(_Bowl()(jnp.asarray(th0), None))
+        assert all(h["trial_objective"] > 0 for h in hist if not h["accepted"])
+
+
+def test_methods_table_compares_what_each_method_reached(tmp_path):
+    from tuning.compare import compare
+
+    base = TuneSettings(segments=1, segment_length=0.02, population=4, heldout_segments=1, heldout_n_M=1,
+                        val_segments=1, n_M=1)
+    rows = compare(0.5, {}, tmp_path, base=dataclasses.replace(base, iters=2),
+                   names=["cem", "adam + smoothing"], say=lambda m: None)
+    assert [r["method"] for r in rows] == ["cem", "adam + smoothing"]
+    assert rows[0]["traj_s"] == pytest.approx(2 * 4 * 3 * 0.02) and rows[0]["descent_steps"] == 0
+    assert rows[1]["traj_s"] >= 2 * 33 * 3 * 0.02 and rows[1]["descent_steps"] >= 1
+    text = (tmp_path / "methods.md").read_text()
+    assert "| cem | 2 |" in text and (tmp_path / "cem" / "gains.json").exists()

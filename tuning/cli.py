@@ -112,9 +112,11 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="tune gains on training scenarios; validate with the hard sign on held-out ones",
                        description="Tune k0..k4 (or eigenvalues) over Chen segments x M; writes gains.json/csv, "
                                    "validation tables and figures to --out.")
-    t.add_argument("--method", choices=("adam", "cem", "cma", "hybrid"), default="hybrid",
-                   help="adam (gradient), cem (population), hybrid = cem then adam (default); cma is not implemented")
-    t.add_argument("--iters", type=int, default=80, help="iterations in total (CEM generations + adam steps)")
+    t.add_argument("--method", choices=("adam", "sgd", "lbfgs", "cem", "cma", "hybrid"), default="hybrid",
+                   help="adam or sgd (gradient descent with step acceptance), lbfgs (optax L-BFGS, zoom line search), "
+                        "cem (population), hybrid = cem then adam (default); cma is not implemented")
+    t.add_argument("--iters", type=int, default=80, help="iterations per row in total (CEM generations + descent "
+                                                         "steps; hybrid: half each)")
     t.add_argument("--segments", type=int, default=8, help="training Chen segments (each on x, y, z)")
     t.add_argument("--segment-length", type=float, default=0.5, help="training segment length [s]")
     t.add_argument("--M-range", type=_floats(2), default=[0.0, 600.0], metavar="LO,HI", help="disturbance range [N]")
@@ -123,10 +125,23 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--objective", choices=("mean", "cvar", "max"), default="mean", help="aggregate over scenarios")
     t.add_argument("--space", choices=("eigs", "raw"), default="eigs", help="parametrisation (default eigs)")
     t.add_argument("--complex-pair", action="store_true", help="eigenvalues as a conjugate pair + a real one")
-    t.add_argument("--phi-stages", type=_floats(), default=[1e3, 3e2], metavar="P1,P2,...",
-                   help="boundary layers of the smoothed law, shrunk by stage (default 1e3,3e2)")
+    t.add_argument("--chattering-budgets", type=_floats(), default=[0.1, 0.5, 2.0, float("inf")], metavar="B1,B2,...",
+                   help="one row per budget on the mean sum|du| per second [A/s]: a finite budget tunes the tanh law "
+                        "and its phi, inf the sign law (default 0.1,0.5,2,inf)")
+    t.add_argument("--warm-iters", type=int, default=40,
+                   help="iterations of every row after the first, which starts at the row before (default 40)")
+    t.add_argument("--branch", type=float, default=3e-3, metavar="M",
+                   help="spool width [m] over which the tanh rows blend the +- branch of b4 (0 = the paper's "
+                        "sgn(x4), a law discontinuous at x4 = 0; default 3e-3)")
+    t.add_argument("--train-friction", choices=("smooth", "hard"), default="smooth",
+                   help="friction of the training runs (default smooth; held-out validation is always hard)")
+    t.add_argument("--phi0", type=float, default=1e5, help="boundary layer of the start [m/s^3] (default 1e5)")
+    t.add_argument("--estimator", choices=("auto", "pathwise", "smoothing"), default="auto",
+                   help="gradient of the descent: pathwise (autodiff), smoothing (Gaussian smoothing, 16 antithetic "
+                        "pairs) or auto (default: smoothing for the sign law and for a budget with the hard branch, "
+                        "else pathwise, with steps into a growing-tangent regime rejected)")
     t.add_argument("--population", type=int, default=64, help="CEM population")
-    t.add_argument("--lr", type=float, default=0.05, help="adam learning rate (log-space)")
+    t.add_argument("--lr", type=float, default=0.2, help="adam learning rate (log-space; steps are backtracked)")
     t.add_argument("--grad-mode", choices=("fwd", "rev"), default="fwd",
                    help="fwd = jacfwd (default, measured faster on the training problem), "
                         "rev = reverse mode with checkpointing")
@@ -139,6 +154,19 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--config", metavar="F", help="TOML config for plant/friction/reference parameters")
     t.add_argument("--quiet", action="store_true", help="no progress bars")
     t.set_defaults(run=_tune)
+
+    mt = sub.add_parser("methods", help="compare the search methods on one row of the Pareto table",
+                        description="Tune one chattering-budget row with cem, hybrid, adam/sgd (smoothing or "
+                                    "pathwise gradients) and L-BFGS from the paper design; writes methods.md/json and "
+                                    "each method's tune output under --out.")
+    mt.add_argument("--budget", type=float, default=0.5, help="chattering budget [A/s] of the row (inf = sign law)")
+    mt.add_argument("--iters", type=int, default=40, help="iterations per method (default 40)")
+    mt.add_argument("--lbfgs-iters", type=int, default=10, help="L-BFGS iterations (each runs a zoom line search "
+                                                                "of reverse-mode gradients; default 10)")
+    mt.add_argument("--only", nargs="+", metavar="NAME", help="a subset of the methods, by first word (cem, hybrid, "
+                                                              "adam, sgd, lbfgs)")
+    mt.add_argument("--out", default="results/methods", help="output folder (default results/methods)")
+    mt.set_defaults(run=_methods)
 
     e = sub.add_parser("export", help="convert gains.json to csv, toml or a C header",
                        description="Convert a gain table; writes to --out or stdout.")
@@ -155,7 +183,8 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--eps", type=float, default=1e-6,
                    help="finite-difference step in log-space (default 1e-6: the ZOH loop is rough at larger steps)")
     c.add_argument("--space", choices=("eigs", "raw"), default="eigs")
-    c.add_argument("--phi", type=float, default=1e3)
+    c.add_argument("--phi", type=float, help="boundary layer [m/s^3] (default: the row's, else 1e3)")
+    c.add_argument("--control-rate", type=float, default=1e4, metavar="HZ", help="controller rate (default 1e4)")
     c.set_defaults(run=_check_grad)
 
     w = sub.add_parser("sweep", help="Monte-Carlo robustness sweep of gain tables under an uncertainty spec",
@@ -223,7 +252,7 @@ def _table_controller(a, d: dict) -> None:
     row = load_row(a.gains, 0 if a.row is None else a.row)
     c = d.setdefault("controller", {})
     c.pop("eigs", None)
-    c.update({k: float(row[k]) for k in GAIN_KEYS} | {"switch": row["switch"]})
+    c.update({k: float(row[k]) for k in GAIN_KEYS} | {"switch": row["switch"], "branch": float(row.get("branch", 0.0))})
 
 
 def _simulate(a) -> int:
@@ -263,6 +292,8 @@ def _simulate(a) -> int:
         grad = jax.jit(jax.grad(lambda g: eh.rollout(g, sc, dataclasses.replace(sim, record_every=0)).metrics.mse))(g_smooth)
         out["grad_mse"] = {k: float(getattr(grad, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")}
         out["grad_switch"] = "tanh"
+        one = eh.stack_scenarios([sc])
+        out["tangent_growth_per_s"] = float(eh.tangent_growth(g_smooth, one, dataclasses.replace(sim, record_every=0))[0])
     if a.plot:
         from tuning.plots import tracking_figure
 
@@ -274,6 +305,9 @@ def _simulate(a) -> int:
           f"u_rms {1e3 * out['u_rms']:.3f} mA  diverged {out['diverged']}")
     if a.grad:
         print("grad_mse (tanh loop): " + "  ".join(f"{k} {v:.4e}" for k, v in out["grad_mse"].items()))
+        verdict = "useful" if out["tangent_growth_per_s"] <= eh.SMOOTH_GROWTH else "NOT useful (relay-like loop)"
+        print(f"tangent growth {out['tangent_growth_per_s']:.3g} 1/s: pathwise gradients {verdict} "
+              f"(threshold {eh.SMOOTH_GROWTH:g} 1/s)")
     return 0
 
 
@@ -308,14 +342,37 @@ def _tune(a) -> int:
             raise ValueError(f"--schedule must look like M=0,150,300, got {a.schedule!r}") from None
     s = TuneSettings(method=a.method, iters=a.iters, segments=a.segments, segment_length=a.segment_length,
                      M_range=tuple(a.M_range), n_M=a.n_M, schedule=schedule, objective=a.objective, seed=a.seed,
-                     space=a.space, complex_pair=a.complex_pair, phi_stages=tuple(a.phi_stages),
-                     population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
+                     space=a.space, complex_pair=a.complex_pair,
+                     budgets=tuple(float(b.real) if isinstance(b, complex) else float(b) for b in a.chattering_budgets),
+                     phi0=a.phi0, branch=a.branch, train_friction=a.train_friction, warm_iters=a.warm_iters, estimator=a.estimator, population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
                      heldout_segments=a.heldout_segments, delay=a.delay)
     import ehajax as eh
 
     setup = eh.config_from_dict(d)
     r = tune(s, Path(a.out), plant=setup.plant, friction=setup.friction, chen=setup.chen, progress=not a.quiet)
     print(f"wrote {a.out}/gains.json, gains.csv, validation.md, figures ({r['wall_s']:.0f} s)")
+    return 0
+
+
+def _methods(a) -> int:
+    from pathlib import Path
+
+    from tuning.compare import CANDIDATES, compare
+
+    names = list(CANDIDATES)
+    if a.only:
+        bad = [w for w in a.only if not any(n.split(" ")[0] == w for n in names)]
+        if bad:
+            raise ValueError(f"--only: unknown method(s) {bad}; choose from cem, hybrid, adam, sgd, lbfgs")
+        names = [n for n in names if n.split(" ")[0] in a.only]
+    if a.iters < 1 or a.lbfgs_iters < 1:
+        raise ValueError("--iters and --lbfgs-iters must be >= 1")
+    iters = {n: a.lbfgs_iters if n.startswith("lbfgs") else a.iters for n in names}
+    rows = compare(a.budget, iters, Path(a.out), names=names)
+    for r in rows:
+        print(f"{r['method']}: held-out {r['heldout_rms_mm']:.4f} mm at {r['heldout_u_tv_per_s']:.3f} A/s, "
+              f"{r['wall_s']:.0f} s, {r['traj_s']:.0f} trajectory-s")
+    print(f"wrote {a.out}/methods.md")
     return 0
 
 
@@ -347,15 +404,20 @@ def _check_grad(a) -> int:
 
         g0 = gains_from_row(load_row(a.gains, a.row))
     else:
-        g0 = eh.paper_placed_gains()
-    space = Space(a.space)
+        g0 = eh.paper_placed_gains(phi=1e3)
+    if a.phi is not None:
+        g0 = g0.replace(phi=a.phi)
+    # the smoothed law at the row's φ; log(k4/φ) is a parameter too
+    space = Space(a.space, tune_phi=True)
     sc, _ = scenario_set(1, 0, "train", [300.0], dtype=np.float64)
-    cfg = eh.SimConfig(T=a.T, dt=1e-5, control_every=10, friction="smooth", u_max=0.01, dtype="float64")
-    obj = Objective(space, sc, cfg)
+    cfg = eh.SimConfig(T=a.T, dt=1e-5, control_every=eh.SimConfig.control_every_for(a.control_rate, 1e-5),
+                       friction="smooth", u_max=0.01, dtype="float64")
+    obj = Objective(space, sc, cfg, switch="tanh", branch=g0.branch)
     theta = space.theta(g0)
-    f = jax.jit(lambda th: obj(th, a.phi))
-    ad = np.asarray(jax.jit(jax.grad(lambda th: obj(th, a.phi)))(theta))
-    print(f"objective {float(f(theta)):.6e} at {space.describe(theta)}  (T = {a.T} s, phi = {a.phi:g}, float64)")
+    f = jax.jit(lambda th: obj(th))
+    ad = np.asarray(jax.jit(jax.jacfwd(lambda th: obj(th)))(theta))
+    print(f"objective {float(f(theta)):.6e} at {space.describe(theta)}  (T = {a.T} s, phi = {float(g0.phi):g}, "
+          f"{a.control_rate:g} Hz, +-10 mA, tanh, branch {g0.branch:g} m, float64)")
     print(f"{'parameter':>10} {'autodiff':>14} {'central FD':>14} {'rel. error':>10}")
     worst = 0.0
     for i, name in enumerate(space.names):

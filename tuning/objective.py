@@ -9,6 +9,17 @@ Per-scenario cost (all terms differentiable through the smoothed law, dimensionl
 
 Aggregates over scenarios: ``mean`` (default), ``cvar`` (mean of the worst α fraction) and
 ``max`` (smooth max, τ·log-mean-exp(J/τ) with τ relative to the batch mean).
+
+A chattering budget b [A/s] is a constraint on the batch mean of Σ|Δu| per second, r, handled
+by a log barrier, relative to the aggregate A (so its pull does not depend on the cost's scale):
+
+    A·(1 − μ·log(1 − r/b))   for r < b,   +inf otherwise   (μ = 0.05: +12 % at r = 0.9 b).
+
+A barrier, not a penalty, because the tuner's steps are accepted only where the objective does
+not get worse: every accepted θ then meets the budget on the training batch.  Two things were
+measured first: a quadratic penalty on the excess (weight 100) let adam sit on the boundary with
+every step rejected; an absolute barrier (μ = 3e-3 added, not relative) let the first line
+search land at r = 0.9999 b from a cost of 500, after which no step was accepted.
 """
 
 from __future__ import annotations
@@ -21,7 +32,8 @@ import numpy as np
 
 import ehajax as eh
 
-__all__ = ["Weights", "scenario_set", "costs", "aggregate_costs", "Objective", "spread", "AGGREGATES"]
+__all__ = ["Weights", "scenario_set", "costs", "aggregate_costs", "chattering_rate", "barrier", "Objective", "spread",
+           "AGGREGATES"]
 
 AGGREGATES = ("mean", "cvar", "max")
 
@@ -76,6 +88,21 @@ def costs(m: eh.Metrics, cfg: eh.SimConfig, w: Weights):
     )
 
 
+def chattering_rate(m: eh.Metrics, cfg: eh.SimConfig):
+    """Σ|Δu| per second [A/s] of each scenario, shape (B,)."""
+    return m.u_tv / cfg.T
+
+
+def barrier(rate, budget: float, mu: float):
+    """Relative log barrier factor of the chattering budget (module docstring): 1 − μ·log(1 − r/b)
+    below the budget, +inf above it; 1 for ``budget = inf``."""
+    if not np.isfinite(budget):
+        return jnp.ones_like(rate)
+    x = rate / budget
+    # jnp.minimum keeps the untaken branch finite, so where() does not leak a NaN gradient.
+    return jnp.where(x < 1.0, 1.0 - mu * jnp.log1p(-jnp.minimum(x, 1.0 - 1e-6)), jnp.inf)
+
+
 def aggregate_costs(J, kind: str = "mean", alpha: float = 0.2, tau: float = 0.1):
     """Batch objective from per-scenario costs J (B,)."""
     if kind == "mean":
@@ -104,21 +131,27 @@ class Objective:
     weights: Weights = Weights()
     kind: str = "mean"
     switch: str = "tanh"
+    branch: float = 0.0
+    budget: float = float("inf")
+    mu: float = 0.05
 
     def __post_init__(self):
         if self.kind not in AGGREGATES:
             raise ValueError(f"objective must be one of {AGGREGATES}, got {self.kind!r}")
+        if not (self.budget > 0 and self.mu > 0):
+            raise ValueError(f"chattering budget and barrier weight must be > 0, got {self.budget!r}, {self.mu!r}")
 
     @property
     def n(self) -> int:
         return int(self.scenarios.chen0.shape[0])
 
-    def per_scenario(self, theta, phi):
-        """(J (…, B), metrics) for θ of shape (5,) or a population (P, 5)."""
+    def per_scenario(self, theta, phi=None):
+        """(J (…, B), metrics) for θ of shape (n,) or a population (P, n); ``phi`` is used only
+        when θ has no log φ entry."""
         theta = jnp.asarray(theta)
         pop = theta.shape[:-1]
         P = int(np.prod(pop)) if pop else 1
-        g = self.space.gains(theta.reshape(P, -1), phi, self.switch)
+        g = self.space.gains(theta.reshape(P, -1), phi, self.switch, self.branch)
         g = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.broadcast_to(a, (P,)), self.n), g)
         sc = jax.tree_util.tree_map(
             lambda a, ax: a if ax is None else jnp.tile(a, (P,) + (1,) * (jnp.ndim(a) - 1)),
@@ -132,11 +165,13 @@ class Objective:
         sharded batch stays sharded (captured by a closure, it would be a constant on one device)."""
         return dataclasses.replace(self, scenarios=scenarios)(theta, phi)
 
-    def __call__(self, theta, phi):
-        J, _ = self.per_scenario(theta, phi)
+    def __call__(self, theta, phi=None):
+        J, m = self.per_scenario(theta, phi)
+        rate = jnp.mean(chattering_rate(m, self.config), -1)
+        agg = lambda j, r: aggregate_costs(j, self.kind) * barrier(r, self.budget, self.mu)  # noqa: E731
         if jnp.ndim(J) == 1:
-            return aggregate_costs(J, self.kind)
-        return jax.vmap(lambda j: aggregate_costs(j, self.kind))(J.reshape(-1, self.n)).reshape(J.shape[:-1])
+            return agg(J, rate)
+        return jax.vmap(agg)(J.reshape(-1, self.n), rate.reshape(-1)).reshape(J.shape[:-1])
 
 
 def spread(scenarios: eh.Scenario) -> eh.Scenario:

@@ -1,4 +1,5 @@
-"""Optimisers over θ: optax adam with φ continuation, the cross-entropy method, and hybrid.
+"""Optimisers over θ: gradient descent with step acceptance (adam or L-BFGS, pathwise or
+Gaussian-smoothing gradients) and the cross-entropy method.
 
 Each takes an :class:`tuning.objective.Objective` and a start θ0 and returns ``(θ, history)``;
 ``history`` is a list of per-iteration dicts, also written as JSON lines by ``log`` when given.
@@ -6,6 +7,8 @@ Each takes an :class:`tuning.objective.Objective` and a start θ0 and returns ``
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 
 import jax
@@ -14,9 +17,13 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-__all__ = ["adam", "cem", "grad_fn", "GRAD_MODES"]
+import ehajax as eh
+
+__all__ = ["descend", "cem", "grad_fn", "Smoothing", "GRAD_MODES", "ESTIMATORS", "DESCENT"]
 
 GRAD_MODES = ("fwd", "rev")
+ESTIMATORS = ("auto", "pathwise", "smoothing")
+DESCENT = ("adam", "sgd", "lbfgs")
 
 
 def grad_fn(objective, mode: str = "fwd"):
@@ -43,57 +50,181 @@ def _record(history, log, row):
         log(row)
 
 
-def adam(objective, theta0, phi_stages, iters: int, lr: float = 0.05, clip: float = 1.0, grad_mode: str = "fwd",
-         validate=None, val_every: int = 10, patience: int = 3, log=None, progress: bool = True,
-         it0: int = 0):
-    """Adam + global-norm clipping on θ, with φ shrunk by stages (``iters`` split over them).
+@dataclasses.dataclass(frozen=True)
+class Smoothing:
+    """Gaussian-smoothing (randomized-smoothing) gradient estimate of f at θ:
 
-    ``validate(θ, φ) -> float`` (optional) is checked every ``val_every`` iterations; a stage
-    stops early after ``patience`` checks without improvement and the best validated θ is kept.
+        ĝ = 1/(2Nσ) · Σ_i [f(θ + σ ε_i) − f(θ − σ ε_i)] ε_i,   ε_i ~ N(0, I),
+
+    the gradient of E f(θ + σε), which stays informative where the pathwise gradient of the
+    sampled loop does not (relay limit cycles, the sign law; Suh et al. 2022).  The 2N + 1
+    points run as one batched call; common random numbers: the same scenarios for all.
+    Non-finite values (a diverged loop, θ over the chattering budget) count as the batch's
+    worst finite value, so the estimate points away from them.
     """
-    vg = grad_fn(objective.of_scenarios, grad_mode)
+
+    pairs: int = 16
+    sigma: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.pairs < 1 or not self.sigma > 0:
+            raise ValueError(f"smoothing needs pairs >= 1 and sigma > 0, got {self.pairs}, {self.sigma}")
+
+    def estimate(self, f_pop, theta, rng):
+        """(f(θ), ĝ) with ``f_pop`` mapping a population (P, n) to (P,) values."""
+        theta = np.asarray(theta, np.float64)
+        eps = rng.standard_normal((self.pairs, theta.size))
+        pop = np.concatenate([theta[None], theta + self.sigma * eps, theta - self.sigma * eps])
+        raw = np.asarray(f_pop(jnp.asarray(pop, jnp.float32)), np.float64)
+        finite = np.isfinite(raw)
+        if not finite[1:].any():
+            return float(raw[0]), np.zeros_like(theta)
+        v = np.where(finite, raw, raw[finite].max())
+        plus, minus = v[1:self.pairs + 1], v[self.pairs + 1:]
+        return float(raw[0]), ((plus - minus)[:, None] * eps).mean(0) / (2 * self.sigma)
+
+
+def _linesearch():
+    # Backtracking on the adam direction: the step is halved until the objective does not
+    # increase, at most 8 times; every step starts from the full adam step (increase_factor
+    # inf): carried over, the shortened length collapsed for good at the chattering budget's
+    # boundary, where many trials fail in a row (measured: stuck from iteration 40).  No Armijo slope
+    # term (slope_rtol = 0): the sampled loop's cost is rough at small scales (|Δu| kinks), so
+    # a decrease predicted by the gradient is often not realised at short steps, and with the
+    # default 1e-4 the step length collapsed to nothing within 10 iterations (measured).
+    return optax.scale_by_backtracking_linesearch(max_backtracking_steps=8, slope_rtol=0.0, decrease_factor=0.5,
+                                                  increase_factor=math.inf, max_learning_rate=1.0)
+
+
+def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.05, clip: float = 1.0,
+            estimator: str = "auto", grad_mode: str = "fwd", smoothing: Smoothing = Smoothing(), phi=None,
+            growth=None, validate=None, val_every: int = 10, patience: int = 3, max_rejections: int = 6,
+            log=None, progress: bool = True, it0: int = 0, label: str | None = None):
+    """Gradient descent with step acceptance on θ: no accepted step makes the objective worse.
+
+    ``method``: ``adam`` (optax adam + global-norm clipping, then a backtracking line search on
+    that direction) or ``lbfgs`` (``optax.lbfgs`` with its zoom line search, pathwise gradients
+    in reverse mode).  Either way the trial point is kept only if its objective is finite and
+    not above the current one; otherwise θ stays and the next step is shorter.
+
+    ``estimator`` (adam): ``pathwise`` (``grad_fn``), ``smoothing`` (:class:`Smoothing`) or
+    ``auto``: pathwise where ``growth(θ)`` (the tangent-growth rate, 1/s) is below
+    :data:`ehajax.SMOOTH_GROWTH`, the pathwise gradient is finite and the last step was
+    accepted, else smoothing.  With pathwise gradients and ``growth`` given, a trial point whose
+    growth rate is above :data:`ehajax.SMOOTH_GROWTH` is rejected too: the descent does not walk
+    into the relay regime, where its next gradient would be noise.  Two cases always use smoothing
+    under ``auto``: the sign law (``objective.switch == "sign"``: no useful pathwise gradient) and
+    a finite chattering budget with the paper's hard ± branch (``objective.branch == 0``): that
+    law is discontinuous where the spool crosses zero, which makes Σ|Δu| rough in θ; at a budgeted
+    optimum the pathwise slope along −ĝ was −1.45 against central differences of −0.06..+0.04
+    for steps 1e-3..3e-2, so adam's steps were rejected one after another.  With a blended
+    branch (``ehajax.controller.b4_bar``) the law is continuous and pathwise gradients are used.
+
+    ``validate(θ) -> float`` (optional) is checked every ``val_every`` iterations; the run stops
+    after ``patience`` checks without improvement and the best validated θ is returned.  It also
+    stops after ``max_rejections`` rejected steps in a row: θ is then at a point that no step the
+    line search tries improves on.
+    Returns ``(θ, history)``.
+    """
+    if method not in DESCENT:
+        raise ValueError(f"descent method must be one of {DESCENT}, got {method!r}")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     space = objective.space
+    sc = objective.scenarios
+    value = jax.jit(lambda th, scenarios: objective.of_scenarios(th, phi, scenarios))
+    f_pop = lambda pop: value(pop, sc)  # noqa: E731
+    if method == "lbfgs":
+        estimator = "pathwise"
+        vg = jax.jit(jax.value_and_grad(lambda th, scenarios: objective.of_scenarios(th, phi, scenarios)))
+        opt = optax.lbfgs()
+    else:
+        vg = grad_fn(lambda th, scenarios: objective.of_scenarios(th, phi, scenarios), grad_mode)
+        base = optax.adam(lr) if method == "adam" else optax.sgd(lr)
+        opt = optax.chain(optax.clip_by_global_norm(clip), base, _linesearch())
+    if estimator == "auto" and (objective.switch == "sign" or (np.isfinite(objective.budget) and not objective.branch)):
+        estimator = "smoothing"
+
+    @jax.jit
+    def update(g, state, theta, v, scenarios):
+        upd, state = opt.update(g, state, theta, value=v, grad=g, value_fn=value, scenarios=scenarios)
+        return space.clip(optax.apply_updates(theta, upd)), state
+
+    rng = np.random.default_rng(smoothing.seed)
     theta = jnp.asarray(theta0, jnp.float32)
+    state = opt.init(theta)
     history = []
-    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
-    per_stage = max(1, iters // len(phi_stages))
-    it = it0
-    bar = tqdm(total=per_stage * len(phi_stages), desc="adam", disable=not progress, leave=False)
-    for stage, phi in enumerate(phi_stages):
-        state = opt.init(theta)
-        best_theta, best_val, bad = theta, np.inf, 0  # best is re-judged at each φ
-        for k in range(per_stage):
-            t0 = time.perf_counter()
-            val, g = vg(theta, phi, objective.scenarios)
-            if not np.isfinite(float(val)) or not np.all(np.isfinite(np.asarray(g))):
-                _record(history, log, {"iter": it, "method": "adam", "stage": stage, "phi": float(phi),
-                                       "objective": float(val), "stopped": "non-finite objective or gradient"})
-                break
-            upd, state = opt.update(g, state, theta)
-            theta_new = space.clip(optax.apply_updates(theta, upd))
-            row = {"iter": it, "method": "adam", "stage": stage, "phi": float(phi), "objective": float(val),
-                   "grad_norm": float(jnp.linalg.norm(g)), "theta": np.asarray(theta).tolist(),
-                   "params": space.describe(theta), "s": time.perf_counter() - t0}
-            if validate is not None and (k % val_every == 0 or k == per_stage - 1):
-                v = float(validate(theta, phi))
-                row["validation"] = v
-                # (the first finite check always improves on inf: inf − 1e-9·inf would be NaN)
-                if v < best_val and (not np.isfinite(best_val) or v < best_val - 1e-9 * abs(best_val)):
-                    best_theta, best_val, bad = theta, v, 0
-                else:
-                    bad += 1
+    best_theta, best_val, bad = theta, np.inf, 0
+    rejected_last, n_rejected = False, 0
+    traj_s = 0.0  # primal trajectory-seconds simulated (a jacfwd pass counts once; its tangents cost more)
+    batch_s = objective.n * objective.config.T
+    name = label or method
+    bar = tqdm(total=iters, desc=name, disable=not progress, leave=False)
+    for k in range(iters):
+        t0 = time.perf_counter()
+        row = {"iter": it0 + k, "method": name}
+        use = estimator
+        if estimator == "auto":
+            rate = float(np.max(np.asarray(growth(theta)))) if growth is not None else -np.inf
+            row["growth"] = rate
+            use = "smoothing" if rate > eh.SMOOTH_GROWTH or rejected_last else "pathwise"
+        if use == "pathwise":
+            traj_s += batch_s
+            val, g = vg(theta, sc)
+            val, g = float(val), np.asarray(g, np.float64)
+            if estimator == "auto" and not np.all(np.isfinite(g)):
+                use = "smoothing"
+        if use == "smoothing":
+            traj_s += (2 * smoothing.pairs + 1) * batch_s
+            val, g = smoothing.estimate(f_pop, np.asarray(theta), rng)
+        row.update(estimator=use, objective=val, grad_norm=float(np.linalg.norm(g)),
+                   theta=np.asarray(theta).tolist(), params=space.describe(theta))
+        if not np.isfinite(val) or not np.all(np.isfinite(g)):
+            row["stopped"] = "non-finite objective or gradient at the current θ"
             _record(history, log, row)
-            bar.update(1)
-            bar.set_postfix(J=f"{float(val):.4g}", phi=f"{phi:g}")
-            it += 1
-            theta = theta_new
-            if validate is not None and bad >= patience:
-                _record(history, log, {"iter": it, "method": "adam", "stage": stage, "phi": float(phi),
-                                       "stopped": f"early stop: validation did not improve in {patience} checks"})
-                break
-        if validate is not None and np.isfinite(best_val):
-            theta = best_theta
+            break
+        if validate is not None and (k % val_every == 0 or k == iters - 1):
+            v = float(validate(theta))
+            row["validation"] = v
+            # (the first finite check always improves on inf: inf − 1e-9·inf would be NaN)
+            if v < best_val and (not np.isfinite(best_val) or v < best_val - 1e-9 * abs(best_val)):
+                best_theta, best_val, bad = theta, v, 0
+            else:
+                bad += 1
+        trial, state = update(jnp.asarray(g, jnp.float32), state, theta, jnp.float32(val), sc)
+        v_trial = float(value(trial, sc))
+        info = getattr(state[-1], "info", None)  # the line search's own evaluations (adam, sgd)
+        traj_s += batch_s * (1 + (int(info.num_linesearch_steps) if info is not None else 0))
+        accepted = bool(np.isfinite(v_trial) and v_trial <= val)
+        if accepted and use == "pathwise" and growth is not None:
+            row["trial_growth"] = float(np.max(np.asarray(growth(trial))))
+            accepted = row["trial_growth"] <= eh.SMOOTH_GROWTH
+        rejected_last = not accepted
+        row.update(accepted=accepted, trial_objective=v_trial, s=time.perf_counter() - t0, traj_s=traj_s)
+        _record(history, log, row)
+        bar.update(1)
+        bar.set_postfix(J=f"{val:.4g}", est=use[0])
+        n_rejected = 0 if accepted else n_rejected + 1
+        if accepted:
+            theta = trial
+        if n_rejected >= max_rejections:
+            _record(history, log, {"iter": it0 + k + 1, "method": name,
+                                   "stopped": f"{max_rejections} steps in a row rejected"})
+            break
+        if validate is not None and bad >= patience:
+            _record(history, log, {"iter": it0 + k + 1, "method": name,
+                                   "stopped": f"early stop: validation did not improve in {patience} checks"})
+            break
     bar.close()
+    if validate is not None:
+        start_val = next((h["validation"] for h in history if "validation" in h), None)
+        v_end = float(validate(theta))
+        if np.isfinite(best_val) and not v_end <= best_val:  # keep the best validated θ
+            theta, v_end = best_theta, best_val
+        _record(history, log, {"iter": it0 + len([h for h in history if "accepted" in h]), "method": name,
+                               "final": True, "validation_start": start_val, "validation_end": v_end,
+                               "accepted_steps": sum(bool(h.get("accepted")) for h in history)})
     return np.asarray(theta), history
 
 
@@ -125,7 +256,9 @@ def cem(objective, theta0, phi: float, generations: int, population: int = 32, e
         mean, std = el.mean(0), np.maximum(el.std(0), 0.02)
         if vals[order[0]] < best_val:
             best_val, best_theta = float(vals[order[0]]), pop[order[0]].copy()
-        _record(history, log, {"iter": it0 + gen, "method": "cem", "phi": float(phi), "objective": best_val,
+        _record(history, log, {"iter": it0 + gen, "method": "cem",
+                               "traj_s": (gen + 1) * population * objective.n * objective.config.T,
+                               "phi": None if phi is None else float(phi), "objective": best_val,
                                "generation_best": float(vals[order[0]]), "generation_median": float(np.median(vals)),
                                "theta": best_theta.tolist(), "params": space.describe(best_theta),
                                "std": std.tolist(), "s": time.perf_counter() - t0})

@@ -7,8 +7,12 @@ Two parametrisations, both in log space so every gain stays positive and steps a
   first two entries are (log −Re λ, log Im λ) of a conjugate pair.
 * ``"raw"`` — θ = (log k0, log k1, log k2, log k3, log k4).
 
-φ (the boundary layer of the smoothed law) is scheduled by the tuner's continuation stages,
-not searched.  ``clip`` keeps θ inside the box bounds after every optimiser step.
+With ``tune_phi`` a sixth entry joins θ, so every method searches the boundary layer φ of the
+smoothed law (eq 24 with tanh(s/φ)) with the gains, as log(k4/φ): inside the layer the law is
+the linear feedback u = −(k4/φ)·s/b̄4, so that entry is its slope and log k4 matters only where
+tanh saturates.  (With log φ instead, one adam run from the same start reached the same training
+RMS, 0.33 mm: the choice is for reading θ, not a measured speed-up.)  Without ``tune_phi`` (the
+sign law, where φ is unused) φ is whatever the caller passes.  ``clip`` keeps θ inside the box bounds.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ BOUNDS = {
     "-l1": (0.3, 3000.0), "-l2": (0.3, 3000.0), "-l3": (0.3, 3000.0),
     "-re": (0.3, 3000.0), "im": (0.01, 3000.0),
     "k0": (1.0, 1e11), "k1": (1.0, 1e8), "k2": (1.0, 1e5),
-    "k3": (1.0, 1e4), "k4": (1e5, 1e9),
+    "k3": (1.0, 1e4), "k4": (1e5, 1e9), "k4/phi": (1e-3, 1e7),
 }
 
 
@@ -41,11 +45,13 @@ class Space:
         kind: ``"eigs"`` or ``"raw"``.
         complex_pair: eigenvalues as one conjugate pair plus a real one (``kind="eigs"`` only).
         plant: nominal plant used for placement (a21, a22).
+        tune_phi: θ ends with log φ [log(m/s³)].
     """
 
     kind: str = "eigs"
     complex_pair: bool = False
     plant: eh.PlantParams = eh.PlantParams()
+    tune_phi: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -56,9 +62,9 @@ class Space:
     @property
     def names(self) -> tuple[str, ...]:
         if self.kind == "raw":
-            return ("k0", "k1", "k2", "k3", "k4")
+            return ("k0", "k1", "k2", "k3", "k4") + (("k4/phi",) if self.tune_phi else ())
         head = ("-re", "im", "-l3") if self.complex_pair else ("-l1", "-l2", "-l3")
-        return head + ("k3", "k4")
+        return head + ("k3", "k4") + (("k4/phi",) if self.tune_phi else ())
 
     @property
     def lower(self) -> np.ndarray:
@@ -71,23 +77,30 @@ class Space:
     def clip(self, theta):
         return jnp.clip(theta, self.lower, self.upper)
 
-    def gains(self, theta, phi, switch: str = "tanh") -> eh.Gains:
-        """Gains at θ (shape (..., 5); traceable, differentiable).  A NumPy θ stays float64."""
+    def gains(self, theta, phi=None, switch: str = "tanh", branch: float = 0.0) -> eh.Gains:
+        """Gains at θ (shape (..., 5), or (..., 6) with ``tune_phi``; traceable, differentiable).
+
+        ``phi`` is used only without ``tune_phi``.  A NumPy θ stays float64.
+        """
         xp = np if isinstance(theta, np.ndarray) else jnp
         v = xp.exp(theta)
+        if self.tune_phi:
+            phi = v[..., 4] / v[..., 5]
+        elif phi is None:
+            phi = 1e4
         if self.kind == "raw":
             return eh.Gains(k0=v[..., 0], k1=v[..., 1], k2=v[..., 2], k3=v[..., 3], k4=v[..., 4], phi=phi,
-                            switch=switch)
+                            switch=switch, branch=branch)
         if self.complex_pair:
             pair = -v[..., 0] + 1j * v[..., 1]
             eigs = xp.stack([pair, xp.conj(pair), -v[..., 2] + 0j], -1)
         else:
             eigs = -v[..., :3]
-        return eh.place(eigs, self.plant, k3=v[..., 3], k4=v[..., 4], phi=phi, switch=switch)
+        return eh.place(eigs, self.plant, k3=v[..., 3], k4=v[..., 4], phi=phi, switch=switch, branch=branch)
 
     def theta(self, gains: eh.Gains) -> np.ndarray:
         """θ of concrete ``gains`` (inverse of :meth:`gains`; eigenvalues via ``eh.eigenvalues``)."""
-        k34 = [np.log(float(gains.k3)), np.log(float(gains.k4))]
+        k34 = [np.log(float(gains.k3)), np.log(float(gains.k4))] + ([np.log(float(gains.k4) / float(gains.phi))] if self.tune_phi else [])
         if self.kind == "raw":
             ks = [float(gains.k0), float(gains.k1), float(gains.k2)]
             if min(ks) <= 0:

@@ -2,8 +2,9 @@
 
 JSON: ``{"schema": "ehajax.gains/1", "provenance": {...}, "rows": [row, ...]}``; each row has
 ``k0..k4``, ``phi``, ``switch``, ``eigenvalues`` (list; a complex one as [re, im]),
-``condition`` (e.g. ``{"M": [0, 600]}``) and ``metrics`` (``train``, ``heldout_hard``,
-``heldout_smooth``).  ``export`` writes csv, toml or a C header.
+``condition`` (e.g. ``{"M": [0, 600], "chattering_budget": 0.5}``; null budget = the sign row)
+and ``metrics`` (``train``, ``heldout`` with the row's own law).  ``export`` writes csv, toml or
+a C header.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ def eigs_json(ev) -> list:
 
 
 def gains_json(g: eh.Gains) -> dict:
-    """k0..k4, phi and switch of ``g`` as plain JSON values."""
-    return {**{k: float(getattr(g, k)) for k in GAIN_KEYS}, "switch": g.switch}
+    """k0..k4, phi, switch and branch of ``g`` as plain JSON values."""
+    return {**{k: float(getattr(g, k)) for k in GAIN_KEYS}, "switch": g.switch, "branch": float(g.branch)}
 
 
 def row_from_gains(g: eh.Gains, condition: dict, metrics: dict, plant=eh.PlantParams(), **extra) -> dict:
@@ -44,7 +45,8 @@ def row_from_gains(g: eh.Gains, condition: dict, metrics: dict, plant=eh.PlantPa
 def gains_from_row(row: dict, switch: str | None = None) -> eh.Gains:
     """:class:`ehajax.Gains` of a table row (``switch`` overrides the row's law)."""
     try:
-        return eh.Gains(**{k: float(row[k]) for k in GAIN_KEYS}, switch=switch or row["switch"])
+        return eh.Gains(**{k: float(row[k]) for k in GAIN_KEYS}, switch=switch or row["switch"],
+                        branch=float(row.get("branch", 0.0)))
     except KeyError as e:
         raise ValueError(f"gain table row lacks {e.args[0]!r}") from None
 
@@ -81,10 +83,11 @@ def _flat(row: dict) -> dict:
     out = {"row": row.get("row", "")}
     out.update({k: repr(float(row[k])) for k in GAIN_KEYS})
     out["switch"] = row["switch"]
+    out["branch"] = repr(float(row.get("branch", 0.0)))
     out["eigenvalues"] = json.dumps(row["eigenvalues"])
     out["condition"] = json.dumps(row["condition"])
     for split, m in row.get("metrics", {}).items():
-        for k in ("rms_mean", "rms_p95", "rms_max", "n_diverged"):
+        for k in ("rms_mean", "rms_p95", "rms_max", "n_diverged", "u_tv_per_s_mean"):
             if k in m:
                 out[f"{split}_{k}"] = m[k]
     return out
@@ -122,7 +125,7 @@ def to_toml(table: dict) -> str:
     for r in table["rows"]:
         lines += ["", "[[rows]]"]
         lines += [f"{k} = {_toml_value(float(r[k]))}" for k in GAIN_KEYS]
-        lines += [f"switch = {json.dumps(r['switch'])}",
+        lines += [f"switch = {json.dumps(r['switch'])}", f"branch = {_toml_value(float(r.get('branch', 0.0)))}",
                   f"eigenvalues = {_toml_value(r['eigenvalues'])}",
                   f"condition = {_toml_value(r['condition'])}"]
     return "\n".join(lines) + "\n"
@@ -143,9 +146,11 @@ def to_c_header(table: dict, name: str = "eha_gains") -> str:
         f"#define {_c_ident(name)}_ROWS {n}",
         "",
         "/* switch: 0 = sign, 1 = tanh, 2 = sat. u = -k4 / b4 * switch(s / phi) [A]. */",
+        "/* branch [m]: 0 = b4 by sgn(x4) (eq 23); > 0 = sqrt(Ps - tanh(x4 / branch) * x3) in b4. */",
         "typedef struct {",
         "    double k0, k1, k2, k3, k4, phi;",
         "    int switch_law;",
+        "    double branch;",
         "    double M_lo, M_hi; /* condition: disturbance range [N] this row was tuned for */",
         f"}} {name}_row;", "",
         f"static const {name}_row {name}[{_c_ident(name)}_ROWS] = {{",
@@ -154,7 +159,8 @@ def to_c_header(table: dict, name: str = "eha_gains") -> str:
     for r in table["rows"]:
         lo, hi = (r.get("condition", {}).get("M") or [0.0, 0.0])[:2]
         ks = ", ".join(f"{float(r[k]):.17g}" for k in GAIN_KEYS)
-        lines.append(f"    {{{ks}, {law[r['switch']]}, {float(lo):.17g}, {float(hi):.17g}}},")
+        lines.append(f"    {{{ks}, {law[r['switch']]}, {float(r.get('branch', 0.0)):.17g}, {float(lo):.17g}, "
+                     f"{float(hi):.17g}}},")
     lines += ["};", "", f"#endif /* {guard} */", ""]
     return "\n".join(lines)
 

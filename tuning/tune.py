@@ -1,16 +1,24 @@
-"""``eha tune``: tune gains on training scenarios, validate with the hard sign on held-out ones.
+"""``eha tune``: a Pareto table of gains, one row per chattering budget and M condition.
 
-Per condition (one M range, or one bucket of ``--schedule``):
+Per condition (one M range, or one bucket of ``--schedule``) and chattering budget b [A/s]:
 
 1. training set: ``segments`` Chen starts (split ``train``) × axes x, y, z × ``n_M`` M values
-   spread over the range; smoothed law (tanh), smooth friction, 10 kHz ZOH, ±10 mA, plant
-   step ``dt`` (5e-5 s by default: ``eha bench`` found the tanh loop within 1 % up to 1e-4 s);
-2. search (``cem``, ``adam`` or ``hybrid`` = cem then adam) from the paper's placed design;
-   adam shrinks φ by stages and stops early on a separate validation split (``val``);
-3. held-out validation — the number that matters: ``heldout`` starts × 3 axes × M values
-   drawn at random in the range (never a training value), **hard sign**, hard friction,
-   10 kHz ZOH over 1e-5 s plant steps, ±10 mA, 1 s; the same for the smoothed law, the
-   paper's placed design and the table's raw gains.
+   spread over the range; smooth friction, 10 kHz ZOH, ±10 mA, plant step ``dt`` (5e-5 s by
+   default: ``eha bench`` found the smoothed loop within 1 % up to 1e-4 s);
+2. the law: b finite → tanh(s/φ) with log(k4/φ) searched with the gains, the ± branch of b̄4
+   blended over ``branch`` [m] of spool travel (a continuous law: ``ehajax.controller.b4_bar``)
+   and the budget on the mean Σ|Δu|/s as a log barrier (``tuning.objective``); b = inf → the
+   paper's sign law itself (hard branch);
+3. search (``cem``, ``adam``, ``sgd``, ``lbfgs`` or ``hybrid``), budgets from the loosest (inf,
+   the sign law) to the tightest: the first row starts at the paper's placed design with
+   ``iters`` iterations, every later one at the row before it with ``warm_iters`` (hybrid: half
+   CEM, half descent, each time) — a continuation along the Pareto front — its
+   layer widened until the start meets the budget; the descent accepts no step that makes the
+   objective worse and stops early on a separate validation split (``val``);
+4. held-out validation — the number that matters: ``heldout`` starts × 3 axes × M values
+   drawn at random in the range (never a training value), with the row's own law, hard
+   friction, 10 kHz ZOH over 1e-5 s plant steps, ±10 mA, 1 s; the same for the paper's placed
+   design and the table's raw gains.
 """
 
 from __future__ import annotations
@@ -28,14 +36,16 @@ import numpy as np
 import ehajax as eh
 
 from .io import atomic_write_json, atomic_write_text
-from .objective import Objective, Weights, aggregate_costs, costs, scenario_set, spread
-from .optimize import adam, cem
+from .objective import Objective, Weights, scenario_set, spread
+from .optimize import ESTIMATORS, Smoothing, cem, descend
 from .space import Space
 from .table import dumps_json, row_from_gains, to_csv
 
 __all__ = ["TuneSettings", "tune", "validation_config", "heldout_M", "METHODS"]
 
-METHODS = ("adam", "cem", "cma", "hybrid")
+METHODS = ("adam", "sgd", "lbfgs", "cem", "cma", "hybrid")
+#: Default chattering budgets [A/s]; inf is the sign-law row.
+BUDGETS = (0.1, 0.5, 2.0, float("inf"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,8 +61,13 @@ class TuneSettings:
     seed: int = 0
     space: str = "eigs"
     complex_pair: bool = False
-    phi_stages: tuple = (1e3, 3e2)
-    lr: float = 0.05
+    budgets: tuple = BUDGETS
+    warm_iters: int = 40
+    phi0: float = 1e5
+    branch: float = 3e-3
+    train_friction: str = "smooth"
+    estimator: str = "auto"
+    lr: float = 0.2
     population: int = 64
     grad_mode: str = "fwd"
     dt: float = 5e-5
@@ -70,7 +85,7 @@ class TuneSettings:
             raise ValueError(f"--method must be one of {METHODS}, got {self.method!r}")
         if self.method == "cma":
             raise ValueError("--method cma is not implemented; use cem (the population method) or hybrid")
-        for k in ("iters", "segments", "n_M", "population", "heldout_segments", "heldout_n_M", "val_segments"):
+        for k in ("iters", "warm_iters", "segments", "n_M", "population", "heldout_segments", "heldout_n_M", "val_segments"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)!r}")
         lo, hi = self.M_range
@@ -78,8 +93,16 @@ class TuneSettings:
             raise ValueError(f"--M-range must be LO,HI with LO < HI, got {self.M_range!r}")
         if self.schedule is not None and len(self.schedule) < 1:
             raise ValueError("--schedule needs at least one M value")
-        if not all(p > 0 for p in self.phi_stages):
-            raise ValueError("phi stages must be > 0")
+        if not self.budgets or not all(b > 0 for b in self.budgets):
+            raise ValueError(f"chattering budgets must be > 0 A/s (inf for the sign law), got {self.budgets!r}")
+        if not self.phi0 > 0:
+            raise ValueError(f"--phi0 must be > 0, got {self.phi0!r}")
+        if self.train_friction not in ("smooth", "hard"):
+            raise ValueError(f"--train-friction must be smooth or hard, got {self.train_friction!r}")
+        if not (np.isfinite(self.branch) and self.branch >= 0):
+            raise ValueError(f"--branch must be >= 0 [m], got {self.branch!r}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"--estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if self.segment_length <= 0 or self.heldout_T <= 0:
             raise ValueError("segment lengths must be > 0")
         if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
@@ -144,19 +167,39 @@ def _conditions(s: TuneSettings) -> list[dict]:
     return out
 
 
+def _law(budget: float) -> str:
+    return "sign" if not np.isfinite(budget) else "tanh"
+
+
+def _budget_label(budget: float) -> str:
+    return "inf" if not np.isfinite(budget) else f"{budget:g}"
+
+
+def _feasible_start(obj: Objective, theta: np.ndarray, say) -> np.ndarray:
+    """θ with the layer widened (k4/φ divided by 3 at a time) until it meets the budget."""
+    if not obj.space.tune_phi:
+        return theta
+    f = jax.jit(obj.of_scenarios)
+    th = np.array(theta, np.float64)
+    for _ in range(12):
+        if np.isfinite(float(f(th, None, obj.scenarios))):
+            return th
+        th[-1] -= np.log(3.0)
+    say(f"  warning: no start within the {obj.budget:g} A/s budget down to k4/phi = {np.exp(th[-1]):.3g}")
+    return th
+
+
 def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.FrictionParams(), chen=eh.ChenParams(),
          progress: bool = True, say=print) -> dict:
     """Run the whole job and write gains.json, gains.csv, validation.{md,json}, tune_log.jsonl, figures."""
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    space = Space(s.space, s.complex_pair, plant)
     every = eh.SimConfig.control_every_for(s.control_rate, s.dt)
-    train_cfg = eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction="smooth", u_max=s.u_max,
-                             checkpoint=s.grad_mode == "rev", delay=s.delay)
+    train_cfg = eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction=s.train_friction, u_max=s.u_max,
+                             checkpoint=s.grad_mode == "rev" or s.method == "lbfgs", delay=s.delay)
     eval_cfg = dataclasses.replace(train_cfg, checkpoint=False)  # training setting, no gradient
     hard_cfg = dataclasses.replace(validation_config(s.heldout_T, s.delay), u_max=s.u_max)
-    log_path = out / "tune_log.jsonl"
-    log_f = open(log_path, "w")
+    log_f = open(out / "tune_log.jsonl", "w")
     history_all = []
 
     def log(row):
@@ -164,77 +207,104 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         log_f.flush()
 
     rows, validation, runs = [], [], []
-    theta_paper = space.theta(eh.paper_placed_gains(plant))
+    paper = eh.paper_placed_gains(plant)
+    descent = "adam" if s.method == "hybrid" else s.method
     for ci, cond in enumerate(_conditions(s)):
         lo, hi = cond["M"]
         train, train_info = scenario_set(s.segments, s.seed, "train", cond["train_M"], plant=plant,
                                          friction=friction, chen=chen)
         val, _ = scenario_set(s.val_segments, s.seed, "val", cond["train_M"][:: max(1, len(cond["train_M"]) // 2)],
                               plant=plant, friction=friction, chen=chen)
+        probe, _ = scenario_set(2, s.seed, "train", [lo, hi], plant=plant, friction=friction, chen=chen)
         ho_M = heldout_M(lo, hi, s.heldout_n_M, s.seed + ci, cond["train_M"])
         held, held_info = scenario_set(s.heldout_segments, s.seed, "heldout", ho_M, plant=plant, friction=friction,
                                        chen=chen)
-        obj = Objective(space, spread(train), train_cfg, s.weights, s.objective)
-        val_obj = Objective(space, spread(val), eval_cfg, s.weights, s.objective)
-        val_jit = jax.jit(val_obj.of_scenarios)
-        val_fn = lambda th, phi: val_jit(th, phi, val_obj.scenarios)  # noqa: E731
-        say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {obj.n} training scenarios ({s.segments} segments x 3 axes x "
-            f"{len(cond['train_M'])} M), {len(held_info['M'])} held-out, method {s.method}")
-
-        def tagged(row, ci=ci):
-            row = {"condition": ci, **row}
-            history_all.append(row)
-            log(row)
-
-        theta = theta_paper
-        n_cem = s.iters if s.method == "cem" else (s.iters // 2 if s.method == "hybrid" else 0)
-        if n_cem:
-            theta, _ = cem(obj, theta, s.phi_stages[0], n_cem, population=s.population, seed=s.seed + ci,
-                           log=tagged, progress=progress)
-        if s.method in ("adam", "hybrid"):
-            n_adam = s.iters - n_cem
-            theta, _ = adam(obj, theta, s.phi_stages, n_adam, lr=s.lr, grad_mode=s.grad_mode, validate=val_fn,
-                            log=tagged, progress=progress, it0=n_cem)
-        phi = float(s.phi_stages[-1] if s.method in ("adam", "hybrid") else s.phi_stages[0])
-        g_smooth = space.gains(np.asarray(theta, np.float64), phi, "tanh")
-        g_smooth = eh.Gains(**{k: float(getattr(g_smooth, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")},
-                            switch="tanh")
-        g_hard = g_smooth.replace(switch="sign")
-        contenders = {"tuned (sign)": g_hard, "tuned (tanh)": g_smooth,
-                      "paper placed (sign)": eh.paper_placed_gains(plant),
-                      "paper table (sign)": eh.paper_table_gains()}
-        res = {}
-        for name, g in contenders.items():
+        train, val = spread(train), spread(val)
+        say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {train.chen0.shape[0]} training scenarios ({s.segments} "
+            f"segments x 3 axes x {len(cond['train_M'])} M), {len(held_info['M'])} held-out, method {s.method}")
+        results = {}
+        for name, g in (("paper placed (sign)", paper), ("paper table (sign)", eh.paper_table_gains())):
             m = eh.simulate_batch(g, held, hard_cfg).metrics
-            res[name] = (m, _summary(m, s.heldout_T))
-        m_train = eh.simulate_batch(g_smooth, train, eval_cfg).metrics
-        J_train = aggregate_costs(costs(m_train, eval_cfg, s.weights), s.objective)
-        metrics = {"train": {**_summary(m_train, s.segment_length), "objective": float(J_train)},
-                   "heldout_hard": res["tuned (sign)"][1], "heldout_smooth": res["tuned (tanh)"][1]}
-        rows.append(row_from_gains(g_hard, dict(cond), metrics, plant, theta=np.asarray(theta).tolist(),
-                                   space=space.kind))
+            results[name] = (m, _summary(m, s.heldout_T))
+        contenders = {"paper placed (sign)": paper}
+        start = None  # the row before, for the continuation
+        for budget in sorted(s.budgets, reverse=True):
+            law = _law(budget)
+            branch = 0.0 if law == "sign" else s.branch
+            space = Space(s.space, s.complex_pair, plant, tune_phi=law != "sign")
+            obj = Objective(space, train, train_cfg, s.weights, s.objective, switch=law, branch=branch, budget=budget)
+            # validation judges tracking, not the training constraint: with the barrier, a
+            # validation split just over the budget is +inf, never improves, and stopped the
+            # descent early while its training objective was still falling (measured)
+            val_obj = dataclasses.replace(obj, scenarios=val, config=eval_cfg, budget=float("inf"))
+            val_jit = jax.jit(val_obj.of_scenarios)
+            grow = jax.jit(lambda th, space=space, law=law, b=branch: eh.tangent_growth(
+                space.gains(th, None, law, b), probe, eval_cfg))
+            tag = f"b={_budget_label(budget)}"
+
+            def tagged(row, ci=ci, tag=tag):
+                row = {"condition": ci, "budget": tag, **row}
+                history_all.append(row)
+                log(row)
+
+            t_row = time.perf_counter()
+            iters = s.iters if start is None else s.warm_iters
+            # hybrid: half CEM, then descent (a warm-started row with descent alone, tried with 40 steps,
+            # stalled at 0.58 mm held-out for b = 2 where CEM + descent reached 0.22 mm)
+            n_cem = iters if s.method == "cem" else (iters // 2 if s.method == "hybrid" else 0)
+            g_start = paper.replace(phi=s.phi0) if start is None else start
+            if g_start.switch == "sign":  # φ is unused by the sign law: start the layer at phi0
+                g_start = g_start.replace(phi=s.phi0)
+            g_start = g_start.replace(branch=branch)
+            theta = _feasible_start(obj, space.theta(g_start), say)
+            if n_cem:
+                # a warm start searches near the row before (CEM spread 0.3 instead of 1 in log space)
+                theta, _ = cem(obj, theta, None, n_cem, population=s.population, seed=s.seed + ci, log=tagged,
+                               progress=progress, sigma0=1.0 if start is None else 0.3)
+            if s.method != "cem":
+                theta, _ = descend(obj, theta, iters - n_cem, method=descent, lr=s.lr, estimator=s.estimator,
+                                   grad_mode=s.grad_mode, smoothing=Smoothing(seed=s.seed + ci), growth=grow,
+                                   validate=lambda th, v=val_jit, vo=val_obj: v(th, None, vo.scenarios),
+                                   log=tagged, progress=progress, it0=n_cem)
+            g = space.gains(np.asarray(theta, np.float64), s.phi0, law)
+            g = eh.Gains(**{k: float(getattr(g, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")}, switch=law,
+                         branch=branch)
+            name = f"tuned, {tag} A/s ({law}{f', phi = {g.phi:.3g}' if law != 'sign' else ''})"
+            m = eh.simulate_batch(g, held, hard_cfg).metrics
+            results[name] = (m, _summary(m, s.heldout_T))
+            contenders[name] = g
+            start = g
+            m_train = eh.simulate_batch(g, train, eval_cfg).metrics
+            J_train = obj(theta)
+            train_rate = float(np.mean(np.asarray(m_train.u_tv, np.float64)) / s.segment_length)
+            metrics = {"train": {**_summary(m_train, s.segment_length), "objective": float(J_train)},
+                       "heldout": results[name][1]}
+            rows.append(row_from_gains(g, {**cond, "chattering_budget": None if not np.isfinite(budget) else budget},
+                                       metrics, plant, theta=np.asarray(theta).tolist(), space=space.kind))
+            r, p = results[name][1], results["paper placed (sign)"][1]
+            say(f"  {tag} A/s ({law}): train {train_rate:.3f} A/s; held-out mean {1e3 * r['rms_mean']:.4f} mm "
+                f"(p95 {1e3 * r['rms_p95']:.4f}, {r['n_diverged']} diverged) at {r['u_tv_per_s_mean']:.3f} A/s; "
+                f"paper {1e3 * p['rms_mean']:.3f} mm -> {p['rms_mean'] / r['rms_mean']:.1f}x lower "
+                f"({time.perf_counter() - t_row:.0f} s)")
         validation.append({"condition": ci, "M": cond["M"], "heldout_M": ho_M.tolist(),
-                           "results": {k: v[1] for k, v in res.items()},
-                           "per_scenario_rms": {k: np.asarray(v[0].rms_error).tolist() for k, v in res.items()},
+                           "results": {k: v[1] for k, v in results.items()},
+                           "per_scenario_rms": {k: np.asarray(v[0].rms_error).tolist() for k, v in results.items()},
                            "heldout": {k: held_info[k] for k in ("axis", "M", "segment")}})
         runs.append((held, held_info, contenders))
-        r = res["tuned (sign)"][1]
-        p = res["paper placed (sign)"][1]
-        say(f"  held-out hard sign: tuned mean {1e3 * r['rms_mean']:.4f} mm (p95 {1e3 * r['rms_p95']:.4f}, worst "
-            f"{1e3 * r['rms_max']:.4f}, {r['n_diverged']} diverged) vs paper {1e3 * p['rms_mean']:.3f} mm "
-            f"-> {p['rms_mean'] / r['rms_mean']:.1f}x lower")
     log_f.close()
 
     provenance = {
         "plant": dataclasses.asdict(plant), "friction": dataclasses.asdict(friction), "chen": dataclasses.asdict(chen),
-        "train": {"dt": s.dt, "control_rate_hz": s.control_rate, "delay_samples": s.delay, "friction": "smooth",
-                  "law": "tanh",
-                  "segment_length_s": s.segment_length, "segments": s.segments, "seed": s.seed},
+        "train": {"dt": s.dt, "control_rate_hz": s.control_rate, "delay_samples": s.delay, "friction": s.train_friction,
+                  "law": "per row (switch, phi)", "segment_length_s": s.segment_length, "segments": s.segments,
+                  "seed": s.seed},
         "heldout": {"dt": hard_cfg.dt, "control_rate_hz": 1.0 / (hard_cfg.dt * hard_cfg.control_every),
-                    "delay_samples": s.delay,
-                    "friction": "hard", "law": "sign", "T_s": s.heldout_T, "segments": s.heldout_segments,
-                    "seed": s.seed},
-        "u_max": s.u_max, "settings": {k: v for k, v in dataclasses.asdict(s).items() if k != "weights"},
+                    "delay_samples": s.delay, "friction": "hard", "law": "per row (switch, phi)", "T_s": s.heldout_T,
+                    "segments": s.heldout_segments, "seed": s.seed},
+        "u_max": s.u_max,
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()
+                     if k not in ("weights", "budgets")},
+        "chattering_budgets": [_budget_label(b) for b in s.budgets],
         "weights": dataclasses.asdict(s.weights), "version": eh.__version__, "git_commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "jax": jax.__version__, "wall_s": time.perf_counter() - t_start,
@@ -251,24 +321,25 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
 
 def _validation_md(validation, delay: int = 0) -> str:
     lines = ["# Held-out validation", "",
-             "Hard sign law unless noted, hard friction, 10 kHz ZOH over 1e-5 s RK4 steps, ±10 mA, "
-             f"{f'a computation delay of {delay} controller sample(s)' if delay else 'no computation delay'}, "
-             "1 s segments on x, y, z; held-out Chen starts and M values (none used in training). RMS error in mm.", ""]
+             "Each row with its own law (sign, or tanh with its φ), hard friction, 10 kHz ZOH over 1e-5 s RK4 steps, "
+             f"±10 mA, {f'a computation delay of {delay} controller sample(s)' if delay else 'no computation delay'}, "
+             "1 s segments on x, y, z; held-out Chen starts and M values (none used in training). RMS error in mm; "
+             "b is the chattering budget on the training mean of Σ|Δu|/s.", ""]
+    f = (lambda x: f"{1e3 * x:.4f}" if x is not None else "n/a")  # noqa: E731
     for v in validation:
         lines += [f"## Condition {v['condition']}: M in [{v['M'][0]:g}, {v['M'][1]:g}] N "
                   f"(held-out M: {', '.join(f'{m:.1f}' for m in v['heldout_M'])})", "",
                   "| gains | mean | p95 | worst | diverged | chattering Σ|Δu|/s [A/s] | time at limit | max x3/Ps |",
                   "|---|---|---|---|---|---|---|---|"]
         for name, r in v["results"].items():
-            f = (lambda x: f"{1e3 * x:.4f}" if x is not None else "n/a")
             lines.append(f"| {name} | {f(r['rms_mean'])} | {f(r['rms_p95'])} | {f(r['rms_max'])} | "
-                         f"{r['n_diverged']}/{r['n']} | {r['u_tv_per_s_mean']:.2f} | {r['frac_u_limit_mean']:.3f} | "
+                         f"{r['n_diverged']}/{r['n']} | {r['u_tv_per_s_mean']:.3f} | {r['frac_u_limit_mean']:.3f} | "
                          f"{r['max_x3_over_Ps']:.2f} |")
-        t, p, sm = v["results"]["tuned (sign)"], v["results"]["paper placed (sign)"], v["results"]["tuned (tanh)"]
-        if t["rms_mean"] and p["rms_mean"]:
-            lines += ["", f"Paper design mean ÷ tuned mean: **{p['rms_mean'] / t['rms_mean']:.1f}×**. "
-                      f"Smooth-to-hard gap (tuned sign − tuned tanh, mean): "
-                      f"{1e3 * (t['rms_mean'] - sm['rms_mean']):+.4f} mm.", ""]
+        p = v["results"]["paper placed (sign)"]
+        tuned = {k: r for k, r in v["results"].items() if k.startswith("tuned") and r["rms_mean"]}
+        if p["rms_mean"] and tuned:
+            lines += [""] + [f"Paper design mean ÷ {k}: **{p['rms_mean'] / r['rms_mean']:.1f}×**." for k, r in
+                             tuned.items()] + [""]
     return "\n".join(lines) + "\n"
 
 
@@ -279,10 +350,11 @@ def _figures(out: Path, history, validation, runs, hard_cfg) -> None:
     from .plots import tracking_figure
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    for ci in sorted({h["condition"] for h in history}):
-        hs = [h for h in history if h["condition"] == ci and "objective" in h and "stopped" not in h]
-        ax.semilogy([h["iter"] for h in hs], [h["objective"] for h in hs], ".-", ms=3, label=f"condition {ci}")
-    ax.set_xlabel("iteration (CEM generation, then adam step)")
+    for key in dict.fromkeys((h["condition"], h["budget"]) for h in history):
+        hs = [h for h in history if (h["condition"], h["budget"]) == key and "objective" in h and "stopped" not in h]
+        ax.semilogy([h["iter"] for h in hs], [h["objective"] for h in hs], ".-", ms=3,
+                    label=f"condition {key[0]}, {key[1]} A/s")
+    ax.set_xlabel("iteration (CEM generation, then descent step)")
     ax.set_ylabel("training objective (best so far for CEM)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
@@ -290,28 +362,30 @@ def _figures(out: Path, history, validation, runs, hard_cfg) -> None:
     atomic_savefig(fig, out / "objective.png", dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(5.5, 5))
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for v in validation:
-        h = 1e3 * np.asarray(v["per_scenario_rms"]["tuned (sign)"])
-        sm = 1e3 * np.asarray(v["per_scenario_rms"]["tuned (tanh)"])
-        ax.scatter(sm, h, s=10, label=f"condition {v['condition']}")
-    lim = ax.get_xlim()[0], max(ax.get_xlim()[1], ax.get_ylim()[1])
-    ax.plot(lim, lim, "k--", lw=0.8, label="hard = smooth")
-    ax.set_xlabel("held-out RMS, smoothed law (tanh) [mm]")
-    ax.set_ylabel("held-out RMS, hard sign [mm]")
-    ax.set_title("tuned gains: hard vs smooth, per held-out scenario", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+        for name, r in v["results"].items():
+            if r["rms_mean"] is None:
+                continue
+            mk = "s" if name.startswith("paper") else "o"
+            ax.loglog(r["u_tv_per_s_mean"], 1e3 * r["rms_mean"], mk, ms=7, label=f"c{v['condition']}: {name}")
+    ax.set_xlabel("held-out chattering, mean Σ|Δu| per second [A/s]")
+    ax.set_ylabel("held-out mean RMS error [mm]")
+    ax.set_title("Pareto table: tracking against chattering (each row with its own law)", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
     fig.tight_layout()
-    atomic_savefig(fig, out / "heldout_hard_vs_smooth.png", dpi=110)
+    atomic_savefig(fig, out / "pareto.png", dpi=110)
     plt.close(fig)
 
     held, info, contenders = runs[0]
-    i = int(np.argsort(validation[0]["per_scenario_rms"]["tuned (sign)"])[len(info["M"]) // 2])  # median case
+    names = [k for k in contenders if k.startswith("tuned")]
+    first = validation[0]["per_scenario_rms"][names[0]]
+    i = int(np.argsort(first)[len(info["M"]) // 2])  # median case of the first row
     one = jax.tree_util.tree_map(lambda a, ax: a if ax is None else a[i], held, eh.batch_in_axes(held),
                                  is_leaf=lambda a: a is None)
     cfg = hard_cfg.recording(hard_cfg.n_steps // 2000)
-    trs = [(f"{name}", eh.simulate(contenders[name], one, cfg).trajectory)
-           for name in ("paper placed (sign)", "tuned (sign)")]
+    shown = ["paper placed (sign)"] + list(dict.fromkeys([names[0], names[-1]]))
+    trs = [(name, eh.simulate(contenders[name], one, cfg).trajectory) for name in shown]
     tracking_figure(out / "before_after.png", trs,
-                    f"held-out case {i}: axis {'xyz'[info['axis'][i]]}, M = {info['M'][i]:.0f} N (median tuned RMS)")
+                    f"held-out case {i}: axis {'xyz'[info['axis'][i]]}, M = {info['M'][i]:.0f} N")

@@ -1,0 +1,75 @@
+"""``eha methods``: the search methods side by side on one row of the Pareto table.
+
+Each method tunes the same row (one chattering budget, the default training problem, from the
+paper's placed design) into ``OUT/<method>/`` with ``eha tune``'s own code, and the table
+compares what each reached on the held-out set against what it cost: wall time and primal
+trajectory-seconds simulated (a CEM generation is P·B runs; a smoothing estimate 2N + 1; a
+pathwise jacfwd pass counts once although its 6 tangents make it about 6-7x a forward run; line
+search trials count once each).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from .io import atomic_write_json, atomic_write_text
+from .tune import TuneSettings, tune
+
+__all__ = ["compare", "CANDIDATES"]
+
+#: name -> TuneSettings changes
+CANDIDATES = {
+    "cem": dict(method="cem"),
+    "hybrid (cem, then adam, auto gradients)": dict(method="hybrid"),
+    "adam + smoothing": dict(method="adam", estimator="smoothing"),
+    "adam + pathwise": dict(method="adam", estimator="pathwise"),
+    "sgd + smoothing": dict(method="sgd", estimator="smoothing"),
+    "lbfgs (pathwise, zoom line search)": dict(method="lbfgs"),
+}
+
+
+def _slug(name: str) -> str:
+    """Folder of a candidate: its first word, and the gradient after a '+' (adam_pathwise)."""
+    return name.split(" ")[0] + ("" if " + " not in name else "_" + name.split(" + ")[1].split(" ")[0])
+
+
+def compare(budget: float, iters: dict, out: Path, base: TuneSettings = TuneSettings(), names=None,
+            progress: bool = False, say=print) -> list[dict]:
+    """Tune the ``budget`` row with each candidate (``iters[name]`` iterations); write methods.md/json."""
+    rows = []
+    for name in names or CANDIDATES:
+        s = dataclasses.replace(base, budgets=(budget,), iters=iters.get(name, base.iters), **CANDIDATES[name])
+        say(f"{name}: {s.iters} iterations")
+        r = tune(s, out / _slug(name), progress=progress, say=lambda m: say("  " + m))
+        log = [json.loads(line) for line in (out / _slug(name) / "tune_log.jsonl").read_text().splitlines()]
+        cem_s = max((h["traj_s"] for h in log if h["method"] == "cem" and "traj_s" in h), default=0.0)
+        desc_s = max((h["traj_s"] for h in log if h["method"] != "cem" and "traj_s" in h), default=0.0)
+        final = next((h for h in log if h.get("final")), {})
+        row = r["table"]["rows"][0]
+        held, train = row["metrics"]["heldout"], row["metrics"]["train"]
+        rows.append({"method": name, "iters": s.iters, "wall_s": r["wall_s"], "traj_s": cem_s + desc_s,
+                     "train_objective": train["objective"], "train_u_tv_per_s": train["u_tv_per_s_mean"],
+                     "heldout_rms_mm": 1e3 * held["rms_mean"], "heldout_u_tv_per_s": held["u_tv_per_s_mean"],
+                     "validation_start": final.get("validation_start"), "validation_end": final.get("validation_end"),
+                     "accepted_steps": final.get("accepted_steps"),
+                     "descent_steps": sum(1 for h in log if "accepted" in h)})
+    atomic_write_json(out / "methods.json", {"budget": budget, "rows": rows})
+    atomic_write_text(out / "methods.md", _markdown(budget, rows))
+    return rows
+
+
+def _markdown(budget: float, rows: list[dict]) -> str:
+    b = "inf (sign law)" if budget == float("inf") else f"{budget:g} A/s (tanh, φ tuned)"
+    lines = [f"# Search methods on one row: chattering budget {b}", "",
+             "Default training problem (8 segments x 3 axes x 3 M, 0.5 s, smooth friction, 10 kHz, ±10 mA), from "
+             "the paper's placed design; held-out with the row's law, hard friction, 1e-5 s steps, 1 s.  "
+             "Trajectory-seconds are primal runs (tuning/compare.py says how each method is counted).", "",
+             "| method | iterations | wall [s] | trajectory-s | train objective | held-out RMS [mm] | "
+             "held-out Σ|Δu|/s | descent steps accepted |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        acc = "—" if not r["descent_steps"] else f"{r['accepted_steps']}/{r['descent_steps']}"
+        lines.append(f"| {r['method']} | {r['iters']} | {r['wall_s']:.0f} | {r['traj_s']:.0f} | "
+                     f"{r['train_objective']:.4f} | {r['heldout_rms_mm']:.4f} | {r['heldout_u_tv_per_s']:.3f} | {acc} |")
+    return "\n".join(lines) + "\n"

@@ -133,14 +133,15 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     space = objective.space
     sc = objective.scenarios
-    value = jax.jit(lambda th, scenarios: objective.of_scenarios(th, phi, scenarios))
+    of = lambda th, scenarios: objective.of_scenarios(th, phi, scenarios)  # noqa: E731
+    value = jax.jit(of)
     f_pop = lambda pop: value(pop, sc)  # noqa: E731
     if method == "lbfgs":
         estimator = "pathwise"
-        vg = jax.jit(jax.value_and_grad(lambda th, scenarios: objective.of_scenarios(th, phi, scenarios)))
+        vg = jax.jit(jax.value_and_grad(of))
         opt = optax.lbfgs()
     else:
-        vg = grad_fn(lambda th, scenarios: objective.of_scenarios(th, phi, scenarios), grad_mode)
+        vg = grad_fn(of, grad_mode)
         base = optax.adam(lr) if method == "adam" else optax.sgd(lr)
         opt = optax.chain(optax.clip_by_global_norm(clip), base, _linesearch())
     if estimator == "auto" and (objective.switch == "sign" or (np.isfinite(objective.budget) and not objective.branch)):
@@ -157,6 +158,7 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     history = []
     best_theta, best_val, bad = theta, np.inf, 0
     rejected_last, n_rejected = False, 0
+    rate = None  # tangent growth at θ, when known
     traj_s = 0.0  # primal trajectory-seconds simulated (a jacfwd pass counts once; its tangents cost more)
     batch_s = objective.n * objective.config.T
     name = label or method
@@ -166,7 +168,8 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
         row = {"iter": it0 + k, "method": name}
         use = estimator
         if estimator == "auto":
-            rate = float(np.max(np.asarray(growth(theta)))) if growth is not None else -np.inf
+            if rate is None:  # else: the accepted trial's rate, measured last step
+                rate = float(np.max(np.asarray(growth(theta)))) if growth is not None else -np.inf
             row["growth"] = rate
             use = "smoothing" if rate > eh.SMOOTH_GROWTH or rejected_last else "pathwise"
         if use == "pathwise":
@@ -193,7 +196,7 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
             else:
                 bad += 1
         trial, state = update(jnp.asarray(g, jnp.float32), state, theta, jnp.float32(val), sc)
-        v_trial = float(value(trial, sc))
+        v_trial = float(value(trial, sc))  # not the line search's value: space.clip may have moved the point
         info = getattr(state[-1], "info", None)  # the line search's own evaluations (adam, sgd)
         traj_s += batch_s * (1 + (int(info.num_linesearch_steps) if info is not None else 0))
         accepted = bool(np.isfinite(v_trial) and v_trial <= val)
@@ -207,7 +210,7 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
         bar.set_postfix(J=f"{val:.4g}", est=use[0])
         n_rejected = 0 if accepted else n_rejected + 1
         if accepted:
-            theta = trial
+            theta, rate = trial, row.get("trial_growth")
         if n_rejected >= max_rejections:
             _record(history, log, {"iter": it0 + k + 1, "method": name,
                                    "stopped": f"{max_rejections} steps in a row rejected"})

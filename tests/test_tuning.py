@@ -111,6 +111,16 @@ def test_budget_barrier_is_infinite_above_the_budget():
     assert np.isinf(float(dataclasses.replace(obj, budget=0.5 * rate)(th)))
 
 
+def test_objective_from_metrics_is_the_objective_of_that_run():
+    obj = _obj(space=Space("eigs", tune_phi=True), n=2)
+    th = obj.space.theta(eh.paper_placed_gains(phi=1e5))
+    _, m = obj.per_scenario(th)
+    rate = float(np.mean(m.u_tv) / CFG.T)
+    for budget in (float("inf"), 1.5 * rate):
+        o = dataclasses.replace(obj, budget=budget)
+        assert float(o.from_metrics(m)) == pytest.approx(float(o(th)), rel=1e-12)
+
+
 def test_cem_is_deterministic_for_a_seed_and_improves():
     obj = _obj()
     th0 = obj.space.theta(eh.paper_placed_gains())
@@ -164,7 +174,7 @@ def tiny_table(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
     rc = main(["tune", "--method", "hybrid", "--iters", "4", "--segments", "1", "--segment-length", "0.02",
                "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600",
-               "--chattering-budgets", "0.5,inf", "--warm-iters", "2", "--out", str(out), "--quiet"])
+               "--chattering-budgets", "0.5,inf", "--continuation", "--warm-iters", "2", "--out", str(out), "--quiet"])
     assert rc == 0
     return out
 
@@ -186,6 +196,9 @@ def test_tune_writes_table_validation_and_figures(tiny_table):
         assert sum(k.startswith("tuned") for k in v["results"]) == 2
     logs = [json.loads(line) for line in (tiny_table / "tune_log.jsonl").read_text().splitlines()]
     assert {row["method"] for row in logs} == {"cem", "adam"}
+    # the hybrid descends the sign row on the sign law itself (no surrogate: θ without log(k4/φ))
+    assert {len(h["theta"]) for h in logs if h["budget"] == "b=inf" and "theta" in h} == {5}
+    assert all(len(r["theta"]) == (5 if r["switch"] == "sign" else 6) for r in d["rows"])
     assert all(r["branch"] == (0.0 if r["switch"] == "sign" else 3e-3) for r in d["rows"])
     for f in ("objective.png", "pareto.png", "before_after.png", "validation.md", "gains.csv"):
         assert (tiny_table / f).stat().st_size > 100
@@ -311,10 +324,15 @@ def test_methods_table_compares_what_each_method_reached(tmp_path):
 
     base = TuneSettings(segments=1, segment_length=0.02, population=4, heldout_segments=1, heldout_n_M=1,
                         val_segments=1, n_M=1)
-    rows = compare(0.5, {}, tmp_path, base=dataclasses.replace(base, iters=2),
-                   names=["cem", "adam + smoothing"], say=lambda m: None)
-    assert [r["method"] for r in rows] == ["cem", "adam + smoothing"]
+    rows = compare(float("inf"), {}, tmp_path, base=dataclasses.replace(base, iters=2),
+                   names=["cem", "adam (auto gradients, the default)"], say=lambda m: None)
+    assert [r["method"] for r in rows] == ["cem", "adam (auto gradients, the default)"]
     assert rows[0]["traj_s"] == pytest.approx(2 * 4 * 3 * 0.02) and rows[0]["descent_steps"] == 0
-    assert rows[1]["traj_s"] >= 2 * 33 * 3 * 0.02 and rows[1]["descent_steps"] >= 1
+    assert rows[1]["traj_s"] >= 2 * 3 * 0.02 and rows[1]["descent_steps"] >= 1
     text = (tmp_path / "methods.md").read_text()
     assert "| cem | 2 |" in text and (tmp_path / "cem" / "gains.json").exists()
+    # gradient-only, the sign row descends the tanh surrogate (θ ends with log(k4/φ)) and exports the sign law
+    log = [json.loads(line) for line in (tmp_path / "adam" / "tune_log.jsonl").read_text().splitlines()]
+    assert {len(h["theta"]) for h in log if "theta" in h} == {6}
+    row = load(tmp_path / "adam" / "gains.json")["rows"][0]
+    assert row["switch"] == "sign" and row["branch"] == 0.0 and len(row["theta"]) == 5

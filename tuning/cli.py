@@ -112,9 +112,9 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="tune gains on training scenarios; validate with the hard sign on held-out ones",
                        description="Tune k0..k4 (or eigenvalues) over Chen segments x M; writes gains.json/csv, "
                                    "validation tables and figures to --out.")
-    t.add_argument("--method", choices=("adam", "sgd", "lbfgs", "cem", "cma", "hybrid"), default="hybrid",
-                   help="adam or sgd (gradient descent with step acceptance), lbfgs (optax L-BFGS, zoom line search), "
-                        "cem (population), hybrid = cem then adam (default); cma is not implemented")
+    t.add_argument("--method", choices=("adam", "sgd", "lbfgs", "cem", "cma", "hybrid"), default="adam",
+                   help="adam (default) or sgd: gradient descent with step acceptance; lbfgs (optax L-BFGS, zoom line "
+                        "search); cem (population); hybrid = cem then adam; cma is not implemented")
     t.add_argument("--iters", type=int, default=80, help="iterations per row in total (CEM generations + descent "
                                                          "steps; hybrid: half each)")
     t.add_argument("--segments", type=int, default=8, help="training Chen segments (each on x, y, z)")
@@ -128,8 +128,11 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--chattering-budgets", type=_floats(), default=[0.1, 0.5, 2.0, float("inf")], metavar="B1,B2,...",
                    help="one row per budget on the mean sum|du| per second [A/s]: a finite budget tunes the tanh law "
                         "and its phi, inf the sign law (default 0.1,0.5,2,inf)")
+    t.add_argument("--continuation", action="store_true",
+                   help="run the rows from the loosest budget to the tightest, each after the first starting at the "
+                        "row before with --warm-iters (default: every row from the paper design with --iters)")
     t.add_argument("--warm-iters", type=int, default=40,
-                   help="iterations of every row after the first, which starts at the row before (default 40)")
+                   help="iterations of a row started at the row before, with --continuation (default 40)")
     t.add_argument("--branch", type=float, default=3e-3, metavar="M",
                    help="spool width [m] over which the tanh rows blend the +- branch of b4 (0 = the paper's "
                         "sgn(x4), a law discontinuous at x4 = 0; default 3e-3)")
@@ -140,6 +143,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="gradient of the descent: pathwise (autodiff), smoothing (Gaussian smoothing, 16 antithetic "
                         "pairs) or auto (default: smoothing for the sign law and for a budget with the hard branch, "
                         "else pathwise, with steps into a growing-tangent regime rejected)")
+    t.add_argument("--no-surrogate", action="store_true",
+                   help="adam/sgd/lbfgs: descend the sign row on the sign law itself (smoothing gradients) instead "
+                        "of on the tanh surrogate (its layer tuned, pathwise gradients) validated on the sign law")
     t.add_argument("--population", type=int, default=64, help="CEM population")
     t.add_argument("--lr", type=float, default=0.2, help="adam learning rate (log-space; steps are backtracked)")
     t.add_argument("--grad-mode", choices=("fwd", "rev"), default="fwd",
@@ -163,8 +169,9 @@ def _parser() -> argparse.ArgumentParser:
     mt.add_argument("--iters", type=int, default=40, help="iterations per method (default 40)")
     mt.add_argument("--lbfgs-iters", type=int, default=10, help="L-BFGS iterations (each runs a zoom line search "
                                                                 "of reverse-mode gradients; default 10)")
-    mt.add_argument("--only", nargs="+", metavar="NAME", help="a subset of the methods, by first word (cem, hybrid, "
-                                                              "adam, sgd, lbfgs)")
+    mt.add_argument("--only", nargs="+", metavar="NAME", help="a subset of the methods, by output folder (cem, hybrid, "
+                                                              "adam, adam_smoothing, adam_pathwise, adam_sign, "
+                                                              "sgd_smoothing, lbfgs)")
     mt.add_argument("--out", default="results/methods", help="output folder (default results/methods)")
     mt.set_defaults(run=_methods)
 
@@ -344,7 +351,8 @@ def _tune(a) -> int:
                      M_range=tuple(a.M_range), n_M=a.n_M, schedule=schedule, objective=a.objective, seed=a.seed,
                      space=a.space, complex_pair=a.complex_pair,
                      budgets=tuple(float(b.real) if isinstance(b, complex) else float(b) for b in a.chattering_budgets),
-                     phi0=a.phi0, branch=a.branch, train_friction=a.train_friction, warm_iters=a.warm_iters, estimator=a.estimator, population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
+                     phi0=a.phi0, branch=a.branch, train_friction=a.train_friction, warm_iters=a.warm_iters, estimator=a.estimator,
+                     surrogate=not a.no_surrogate, continuation=a.continuation, population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
                      heldout_segments=a.heldout_segments, delay=a.delay)
     import ehajax as eh
 
@@ -361,10 +369,11 @@ def _methods(a) -> int:
 
     names = list(CANDIDATES)
     if a.only:
-        bad = [w for w in a.only if not any(n.split(" ")[0] == w for n in names)]
+        folders = {CANDIDATES[n][0]: n for n in names}
+        bad = [w for w in a.only if w not in folders]
         if bad:
-            raise ValueError(f"--only: unknown method(s) {bad}; choose from cem, hybrid, adam, sgd, lbfgs")
-        names = [n for n in names if n.split(" ")[0] in a.only]
+            raise ValueError(f"--only: unknown method(s) {bad}; choose from {', '.join(folders)}")
+        names = [folders[w] for w in a.only]
     if a.iters < 1 or a.lbfgs_iters < 1:
         raise ValueError("--iters and --lbfgs-iters must be >= 1")
     iters = {n: a.lbfgs_iters if n.startswith("lbfgs") else a.iters for n in names}

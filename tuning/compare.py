@@ -19,20 +19,17 @@ from .tune import TuneSettings, tune
 
 __all__ = ["compare", "CANDIDATES"]
 
-#: name -> TuneSettings changes
+#: name -> (output folder, TuneSettings changes)
 CANDIDATES = {
-    "cem": dict(method="cem"),
-    "hybrid (cem, then adam, auto gradients)": dict(method="hybrid"),
-    "adam + smoothing": dict(method="adam", estimator="smoothing"),
-    "adam + pathwise": dict(method="adam", estimator="pathwise"),
-    "sgd + smoothing": dict(method="sgd", estimator="smoothing"),
-    "lbfgs (pathwise, zoom line search)": dict(method="lbfgs"),
+    "cem": ("cem", dict(method="cem")),
+    "hybrid (cem, then adam, auto gradients)": ("hybrid", dict(method="hybrid")),
+    "adam (auto gradients, the default)": ("adam", dict(method="adam")),
+    "adam + smoothing": ("adam_smoothing", dict(method="adam", estimator="smoothing")),
+    "adam + pathwise": ("adam_pathwise", dict(method="adam", estimator="pathwise")),
+    "adam on the sign law itself (auto: smoothing)": ("adam_sign", dict(method="adam", surrogate=False)),
+    "sgd + smoothing": ("sgd_smoothing", dict(method="sgd", estimator="smoothing")),
+    "lbfgs (pathwise, zoom line search)": ("lbfgs", dict(method="lbfgs")),
 }
-
-
-def _slug(name: str) -> str:
-    """Folder of a candidate: its first word, and the gradient after a '+' (adam_pathwise)."""
-    return name.split(" ")[0] + ("" if " + " not in name else "_" + name.split(" + ")[1].split(" ")[0])
 
 
 def compare(budget: float, iters: dict, out: Path, base: TuneSettings = TuneSettings(), names=None,
@@ -40,16 +37,19 @@ def compare(budget: float, iters: dict, out: Path, base: TuneSettings = TuneSett
     """Tune the ``budget`` row with each candidate (``iters[name]`` iterations); write methods.md/json."""
     rows = []
     for name in names or CANDIDATES:
-        s = dataclasses.replace(base, budgets=(budget,), iters=iters.get(name, base.iters), **CANDIDATES[name])
+        if budget != float("inf") and CANDIDATES[name][1].get("surrogate") is False:
+            continue  # the surrogate is the sign row's: at a finite budget this is plain adam again
+        slug, changes = CANDIDATES[name]
+        s = dataclasses.replace(base, budgets=(budget,), iters=iters.get(name, base.iters), **changes)
         say(f"{name}: {s.iters} iterations")
-        r = tune(s, out / _slug(name), progress=progress, say=lambda m: say("  " + m))
-        log = [json.loads(line) for line in (out / _slug(name) / "tune_log.jsonl").read_text().splitlines()]
+        r = tune(s, out / slug, progress=progress, say=lambda m: say("  " + m))
+        log = [json.loads(line) for line in (out / slug / "tune_log.jsonl").read_text().splitlines()]
         cem_s = max((h["traj_s"] for h in log if h["method"] == "cem" and "traj_s" in h), default=0.0)
         desc_s = max((h["traj_s"] for h in log if h["method"] != "cem" and "traj_s" in h), default=0.0)
         final = next((h for h in log if h.get("final")), {})
         row = r["table"]["rows"][0]
         held, train = row["metrics"]["heldout"], row["metrics"]["train"]
-        rows.append({"method": name, "iters": s.iters, "wall_s": r["wall_s"], "traj_s": cem_s + desc_s,
+        rows.append({"method": name, "folder": slug, "iters": s.iters, "wall_s": r["wall_s"], "traj_s": cem_s + desc_s,
                      "train_objective": train["objective"], "train_u_tv_per_s": train["u_tv_per_s_mean"],
                      "heldout_rms_mm": 1e3 * held["rms_mean"], "heldout_u_tv_per_s": held["u_tv_per_s_mean"],
                      "validation_start": final.get("validation_start"), "validation_end": final.get("validation_end"),

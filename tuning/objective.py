@@ -165,13 +165,18 @@ class Objective:
         sharded batch stays sharded (captured by a closure, it would be a constant on one device)."""
         return dataclasses.replace(self, scenarios=scenarios)(theta, phi)
 
+    def from_metrics(self, m: eh.Metrics):
+        """The objective of one batch from its metrics (leaves of shape (B,)): what ``self(θ)``
+        returns when the run at θ gave ``m``."""
+        rate = jnp.mean(chattering_rate(m, self.config))
+        return aggregate_costs(costs(m, self.config, self.weights), self.kind) * barrier(rate, self.budget, self.mu)
+
     def __call__(self, theta, phi=None):
         J, m = self.per_scenario(theta, phi)
-        rate = jnp.mean(chattering_rate(m, self.config), -1)
-        agg = lambda j, r: aggregate_costs(j, self.kind) * barrier(r, self.budget, self.mu)  # noqa: E731
         if jnp.ndim(J) == 1:
-            return agg(J, rate)
-        return jax.vmap(agg)(J.reshape(-1, self.n), rate.reshape(-1)).reshape(J.shape[:-1])
+            return self.from_metrics(m)
+        flat = jax.tree_util.tree_map(lambda a: a.reshape(-1, self.n), m)
+        return jax.vmap(self.from_metrics)(flat).reshape(J.shape[:-1])
 
 
 def spread(scenarios: eh.Scenario) -> eh.Scenario:

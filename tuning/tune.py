@@ -9,12 +9,15 @@ Per condition (one M range, or one bucket of ``--schedule``) and chattering budg
    blended over ``branch`` [m] of spool travel (a continuous law: ``ehajax.controller.b4_bar``)
    and the budget on the mean Σ|Δu|/s as a log barrier (``tuning.objective``); b = inf → the
    paper's sign law itself (hard branch);
-3. search (``cem``, ``adam``, ``sgd``, ``lbfgs`` or ``hybrid``), budgets from the loosest (inf,
-   the sign law) to the tightest: the first row starts at the paper's placed design with
-   ``iters`` iterations, every later one at the row before it with ``warm_iters`` (hybrid: half
-   CEM, half descent, each time) — a continuation along the Pareto front — its
-   layer widened until the start meets the budget; the descent accepts no step that makes the
-   objective worse and stops early on a separate validation split (``val``);
+3. search: ``adam`` (the default: gradient descent with step acceptance, ``tuning.optimize.descend``),
+   ``sgd``, ``lbfgs``, ``cem`` (population) or ``hybrid`` (half CEM, then adam).  Every row starts at
+   the paper's placed design with ``iters`` iterations; with ``continuation`` the rows run from the
+   loosest budget to the tightest, each later one starting at the row before it with ``warm_iters``
+   (its layer widened until the start meets the budget).  The gradient methods tune the sign row
+   on a smooth surrogate (``surrogate``): the tanh law with its layer tuned and the blended branch,
+   whose pathwise gradient is informative where the sign law's is not; the step acceptance runs on
+   the surrogate and the validation that picks the returned θ runs on the sign law itself.  The
+   descent stops early on a separate validation split (``val``);
 4. held-out validation — the number that matters: ``heldout`` starts × 3 axes × M values
    drawn at random in the range (never a training value), with the row's own law, hard
    friction, 10 kHz ZOH over 1e-5 s plant steps, ±10 mA, 1 s; the same for the paper's placed
@@ -50,7 +53,7 @@ BUDGETS = (0.1, 0.5, 2.0, float("inf"))
 
 @dataclasses.dataclass(frozen=True)
 class TuneSettings:
-    method: str = "hybrid"
+    method: str = "adam"
     iters: int = 80
     segments: int = 8
     segment_length: float = 0.5
@@ -67,6 +70,8 @@ class TuneSettings:
     branch: float = 3e-3
     train_friction: str = "smooth"
     estimator: str = "auto"
+    surrogate: bool = True
+    continuation: bool = False
     lr: float = 0.2
     population: int = 64
     grad_mode: str = "fwd"
@@ -231,14 +236,25 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         for budget in sorted(s.budgets, reverse=True):
             law = _law(budget)
             branch = 0.0 if law == "sign" else s.branch
+            # the sign row's descent follows the gradient of a smooth surrogate, the tanh law with its
+            # layer tuned and the blended branch, and selects on the sign law itself (validation below).
+            # Gradient-only from the paper design: 0.295 mm held-out in 47 s (40 steps) where the
+            # smoothing descent on the sign law reached 0.689 mm.  Not after CEM (hybrid): from CEM's
+            # sign-law θ the surrogate descent ended at 0.386 mm, the smoothing descent at 0.314 mm.
+            surrogate = law == "sign" and s.surrogate and s.method in ("adam", "sgd", "lbfgs")
+            d_law, d_branch = ("tanh", s.branch) if surrogate else (law, branch)
             space = Space(s.space, s.complex_pair, plant, tune_phi=law != "sign")
+            d_space = Space(s.space, s.complex_pair, plant, tune_phi=d_law != "sign")
             obj = Objective(space, train, train_cfg, s.weights, s.objective, switch=law, branch=branch, budget=budget)
-            # validation judges tracking, not the training constraint: with the barrier, a
-            # validation split just over the budget is +inf, never improves, and stopped the
+            d_obj = dataclasses.replace(obj, space=d_space, switch=d_law, branch=d_branch)
+            # validation judges tracking with the row's own law, not the training constraint: with the
+            # barrier, a validation split just over the budget is +inf, never improves, and stopped the
             # descent early while its training objective was still falling (measured)
             val_obj = dataclasses.replace(obj, scenarios=val, config=eval_cfg, budget=float("inf"))
             val_jit = jax.jit(val_obj.of_scenarios)
-            grow = jax.jit(lambda th, space=space, law=law, b=branch: eh.tangent_growth(
+            n_law = len(space.names)  # the surrogate's θ ends with one more entry, log(k4/φ)
+            validate = lambda th, v=val_jit, vo=val_obj, n=n_law: v(th[:n], None, vo.scenarios)  # noqa: E731
+            grow = jax.jit(lambda th, space=d_space, law=d_law, b=d_branch: eh.tangent_growth(
                 space.gains(th, None, law, b), probe, eval_cfg))
             tag = f"b={_budget_label(budget)}"
 
@@ -248,24 +264,24 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
                 log(row)
 
             t_row = time.perf_counter()
-            iters = s.iters if start is None else s.warm_iters
-            # hybrid: half CEM, then descent (a warm-started row with descent alone, tried with 40 steps,
-            # stalled at 0.58 mm held-out for b = 2 where CEM + descent reached 0.22 mm)
+            warm = start is not None and s.continuation
+            iters = s.warm_iters if warm else s.iters
             n_cem = iters if s.method == "cem" else (iters // 2 if s.method == "hybrid" else 0)
-            g_start = paper.replace(phi=s.phi0) if start is None else start
+            g_start = paper.replace(phi=s.phi0) if not warm else start
             if g_start.switch == "sign":  # φ is unused by the sign law: start the layer at phi0
                 g_start = g_start.replace(phi=s.phi0)
-            g_start = g_start.replace(branch=branch)
-            theta = _feasible_start(obj, space.theta(g_start), say)
+            theta = _feasible_start(obj, space.theta(g_start.replace(branch=branch)), say)
             if n_cem:
                 # a warm start searches near the row before (CEM spread 0.3 instead of 1 in log space)
                 theta, _ = cem(obj, theta, None, n_cem, population=s.population, seed=s.seed + ci, log=tagged,
-                               progress=progress, sigma0=1.0 if start is None else 0.3)
+                               progress=progress, sigma0=0.3 if warm else 1.0)
             if s.method != "cem":
-                theta, _ = descend(obj, theta, iters - n_cem, method=descent, lr=s.lr, estimator=s.estimator,
+                if surrogate:  # append log(k4/φ) at φ = phi0 (θ[n − 1] is log k4 in both spaces)
+                    theta = np.append(theta, theta[n_law - 1] - np.log(s.phi0))
+                theta, _ = descend(d_obj, theta, iters - n_cem, method=descent, lr=s.lr, estimator=s.estimator,
                                    grad_mode=s.grad_mode, smoothing=Smoothing(seed=s.seed + ci), growth=grow,
-                                   validate=lambda th, v=val_jit, vo=val_obj: v(th, None, vo.scenarios),
-                                   log=tagged, progress=progress, it0=n_cem)
+                                   validate=validate, log=tagged, progress=progress, it0=n_cem)
+                theta = np.asarray(theta)[:n_law]
             g = space.gains(np.asarray(theta, np.float64), s.phi0, law)
             g = eh.Gains(**{k: float(getattr(g, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")}, switch=law,
                          branch=branch)
@@ -275,7 +291,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             contenders[name] = g
             start = g
             m_train = eh.simulate_batch(g, train, eval_cfg).metrics
-            J_train = obj(theta)
+            J_train = obj.from_metrics(m_train)  # the exported row's own law (not the surrogate's)
             train_rate = float(np.mean(np.asarray(m_train.u_tv, np.float64)) / s.segment_length)
             metrics = {"train": {**_summary(m_train, s.segment_length), "objective": float(J_train)},
                        "heldout": results[name][1]}

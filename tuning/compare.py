@@ -47,9 +47,11 @@ def compare(budget: float, iters: dict, out: Path, base: TuneSettings = TuneSett
         cem_s = max((h["traj_s"] for h in log if h["method"] == "cem" and "traj_s" in h), default=0.0)
         desc_s = max((h["traj_s"] for h in log if h["method"] != "cem" and "traj_s" in h), default=0.0)
         final = next((h for h in log if h.get("final")), {})
+        cem_wall = sum(h.get("s", 0.0) for h in log if h["method"] == "cem")  # the first one includes its compilation
         row = r["table"]["rows"][0]
         held, train = row["metrics"]["heldout"], row["metrics"]["train"]
-        rows.append({"method": name, "folder": slug, "iters": s.iters, "wall_s": r["wall_s"], "traj_s": cem_s + desc_s,
+        rows.append({"method": name, "folder": slug, "iters": s.iters, "wall_s": r["wall_s"], "cem_wall_s": cem_wall,
+                     "traj_s": cem_s + desc_s,
                      "train_objective": train["objective"], "train_u_tv_per_s": train["u_tv_per_s_mean"],
                      "heldout_rms_mm": 1e3 * held["rms_mean"], "heldout_u_tv_per_s": held["u_tv_per_s_mean"],
                      "validation_start": final.get("validation_start"), "validation_end": final.get("validation_end"),
@@ -66,10 +68,11 @@ def _markdown(budget: float, rows: list[dict]) -> str:
              "Default training problem (8 segments x 3 axes x 3 M, 0.5 s, smooth friction, 10 kHz, ±10 mA), from "
              "the paper's placed design; held-out with the row's law, hard friction, 1e-5 s steps, 1 s.  "
              "Trajectory-seconds are primal runs (tuning/compare.py says how each method is counted).", "",
-             "| method | iterations | wall [s] | trajectory-s | train objective | held-out RMS [mm] | "
-             "held-out Σ|Δu|/s | descent steps accepted |", "|---|---|---|---|---|---|---|---|"]
+             "| method | iterations | wall [s] | of it, CEM generations [s] | trajectory-s | train objective | "
+             "held-out RMS [mm] | held-out Σ|Δu|/s | descent steps accepted |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         acc = "—" if not r["descent_steps"] else f"{r['accepted_steps']}/{r['descent_steps']}"
-        lines.append(f"| {r['method']} | {r['iters']} | {r['wall_s']:.0f} | {r['traj_s']:.0f} | "
+        cw = f"{r['cem_wall_s']:.0f}" if r["cem_wall_s"] else "—"
+        lines.append(f"| {r['method']} | {r['iters']} | {r['wall_s']:.0f} | {cw} | {r['traj_s']:.0f} | "
                      f"{r['train_objective']:.4f} | {r['heldout_rms_mm']:.4f} | {r['heldout_u_tv_per_s']:.3f} | {acc} |")
     return "\n".join(lines) + "\n"

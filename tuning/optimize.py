@@ -150,7 +150,9 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     @jax.jit
     def update(g, state, theta, v, scenarios):
         upd, state = opt.update(g, state, theta, value=v, grad=g, value_fn=value, scenarios=scenarios)
-        return space.clip(optax.apply_updates(theta, upd)), state
+        step = optax.apply_updates(theta, upd)
+        trial = space.clip(step)
+        return trial, jnp.any(trial != step), state
 
     rng = np.random.default_rng(smoothing.seed)
     theta = jnp.asarray(theta0, jnp.float32)
@@ -195,8 +197,10 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
                 best_theta, best_val, bad = theta, v, 0
             else:
                 bad += 1
-        trial, state = update(jnp.asarray(g, jnp.float32), state, theta, jnp.float32(val), sc)
-        v_trial = float(value(trial, sc))  # not the line search's value: space.clip may have moved the point
+        trial, clipped, state = update(jnp.asarray(g, jnp.float32), state, theta, jnp.float32(val), sc)
+        # the line search's own value at its point, unless space.clip moved it (one forward run saved)
+        ls_value = getattr(state[-1], "value", None)
+        v_trial = float(value(trial, sc) if bool(clipped) or ls_value is None else ls_value)
         info = getattr(state[-1], "info", None)  # the line search's own evaluations (adam, sgd)
         traj_s += batch_s * (1 + (int(info.num_linesearch_steps) if info is not None else 0))
         accepted = bool(np.isfinite(v_trial) and v_trial <= val)

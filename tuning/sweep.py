@@ -14,7 +14,11 @@ Sensitivities are elasticities ∂log RMS / ∂log k_i per sample, by central di
 ±``step`` on each gain of the hard-sign loop itself.  Autodiff is not used for them: the
 pathwise derivative of a 1 s chattering sampled loop grows without bound (its tangent passed
 1e30 in float64 on the tuned and the paper gains), and derivatives truncated to short windows
-were ~0 because the error responds to the gains over the slow closed-loop poles.
+were ~0 because the error responds to the gains over the slow closed-loop poles.  Not for the
+smooth tanh rows either: under the sweep's hard (Karnopp) friction their ``jacfwd`` elasticities
+differed from central differences by up to 0.43 at every step from 1e-3 to 5e-2 (float64, the
+0.5 A/s row), against 0.06-0.14 with smooth friction; the stick band's state-dependent switch
+contributes jumps that a pathwise tangent does not see.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
 # make run  : create .venv if missing, install, run the main job: reproduce the paper, tune, validate, sweep
+#             (on the paper plant and on the physical one)
 # make test : create .venv if missing, install, run the tests
 PYTHON ?= python3
 VENV := .venv
@@ -6,6 +7,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 .PHONY: run test install clean
+
+SWEPT := results/tuned/gains.json results/tuned/gains.json\#2 results/tuned_delay1/gains.json \
+	results/tuned_delay1/gains.json\#2 paper
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -22,8 +26,9 @@ run: $(STAMP)
 	$(BIN)/eha tune --out results/tuned
 	$(BIN)/eha tune --delay 1 --out results/tuned_delay1
 	# gains.json#2 is the 0.5 A/s row: rows run from the loosest budget (inf = sign law, 2, 0.5, 0.1)
-	$(BIN)/eha sweep --gains results/tuned/gains.json results/tuned/gains.json#2 results/tuned_delay1/gains.json \
-		results/tuned_delay1/gains.json#2 paper --samples 2000 --out results/sweep --fresh
+	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --out results/sweep --fresh
+	# the same tables on the same samples, on the physical plant (two chambers, cavitation, end stops)
+	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --plant physical --out results/sweep_physical --fresh
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

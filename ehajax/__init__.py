@@ -1,7 +1,8 @@
 """ehajax: differentiable JAX simulator of an electro-hydraulic actuator under block-control +
 sliding-mode + integral control tracking a Chen chaotic reference.
 
-Data path: parameters → reference → plant → controller → closed loop → metrics.
+Data path: parameters → reference → plant (the paper's (27), or the physical two-chamber plant)
+→ controller → closed loop → metrics.
 """
 
 
@@ -21,6 +22,7 @@ from .gains import (
     place,
 )
 from .loop import (
+    PLANTS,
     Result,
     Scenario,
     SimConfig,
@@ -35,6 +37,7 @@ from .loop import (
 from .metrics import METRIC_NAMES, Metrics, aggregate
 from .parallel import BATCH_AXIS, batch_mesh, pad_batch, shard_batch
 from .params import FrictionParams, PlantParams
+from .physical import HydraulicParams, centre_state, chamber_volumes, physical_field, physical_rates, relieve
 from .sensor import MeasurementNoise
 from .plant import (
     FRICTION_MODES,

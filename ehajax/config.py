@@ -1,12 +1,14 @@
 """TOML configuration ↔ parameter objects.
 
-A config file has up to five tables; every key is optional and defaults to the paper::
+A config file has up to six tables; every key is optional and defaults to the paper::
 
     [plant]       # PlantParams fields: m, ks, bd, Ps, area, alpha, beta, gamma, an, bn, cn, tau, Ka, M
     [friction]    # FrictionParams fields: Fc, Fs, vs, dv, v_smooth
+    [hydraulics]  # HydraulicParams fields of the physical plant: Vt, Pt, p_cav, stroke, k_stop, ...
     [reference]   # axis = "x"|"y"|"z", chen_start = [x, y, z], a, b, c, scale
     [controller]  # eigs = [l1, l2, l3]  or  k0, k1, k2;  k3, k4, phi, switch, branch
-    [sim]         # T, dt, control_rate (Hz), friction = "off"|"hard"|"smooth", u_max, precision
+    [sim]         # T, dt, control_rate (Hz), friction = "off"|"hard"|"smooth", u_max, precision,
+                  # plant = "paper"|"physical"
 
 Unknown tables or keys raise ``ValueError`` naming them, so a typo never passes silently.
 """
@@ -21,6 +23,7 @@ import numpy as np
 from .gains import PAPER_EIGS, Gains, place
 from .loop import SimConfig
 from .params import FrictionParams, PlantParams
+from .physical import HydraulicParams, derived
 from .reference import AXES, PAPER_CHEN_START, ChenParams
 
 __all__ = ["Setup", "load_config", "config_from_dict", "check_tables", "read_toml", "PRECISIONS"]
@@ -29,12 +32,14 @@ PRECISIONS = {"f32": "float32", "f64": "float64"}
 _PLANT = tuple(f.name for f in dataclasses.fields(PlantParams))
 _FRICTION = tuple(f.name for f in dataclasses.fields(FrictionParams))
 _CHEN = tuple(f.name for f in dataclasses.fields(ChenParams))
+_HYDRAULICS = tuple(f.name for f in dataclasses.fields(HydraulicParams))
 _KEYS = {
     "plant": _PLANT,
     "friction": _FRICTION,
+    "hydraulics": _HYDRAULICS,
     "reference": ("axis", "chen_start") + _CHEN,
     "controller": ("eigs", "k0", "k1", "k2", "k3", "k4", "phi", "switch", "branch"),
-    "sim": ("T", "dt", "control_rate", "friction", "u_max", "precision", "record_every"),
+    "sim": ("T", "dt", "control_rate", "friction", "u_max", "precision", "record_every", "plant"),
 }
 
 
@@ -49,6 +54,7 @@ class Setup:
     sim: SimConfig
     axis: int
     chen_start: tuple
+    hydraulics: HydraulicParams = HydraulicParams()
 
 
 def _float(section, key, v):
@@ -76,6 +82,7 @@ def config_from_dict(d: dict) -> Setup:
 
     plant = PlantParams(**{k: _float("plant", k, v) for k, v in get("plant").items()})
     friction = FrictionParams(**{k: _float("friction", k, v) for k, v in get("friction").items()})
+    hydraulics = HydraulicParams(**{k: _float("hydraulics", k, v) for k, v in get("hydraulics").items()})
     ref = dict(get("reference"))
     axis_name = ref.pop("axis", "x")
     if axis_name not in AXES:
@@ -121,7 +128,9 @@ def config_from_dict(d: dict) -> Setup:
     if "T" in s:
         s["T"] = _float("sim", "T", s["T"])
     sim = SimConfig(dt=dt, dtype=PRECISIONS[precision], **s)
-    return Setup(plant, friction, chen, gains, sim, AXES[axis_name], start)
+    if sim.plant == "physical":
+        derived(plant, hydraulics)  # the stroke must fit the chambers: say so now, not in a trace
+    return Setup(plant, friction, chen, gains, sim, AXES[axis_name], start, hydraulics)
 
 
 def read_toml(path, what: str = "config file") -> dict:

@@ -1,9 +1,11 @@
 """Closed loop: controller → ZOH → fixed-step RK4 of the plant, in one ``lax.scan`` (§IV).
 
-The carry packs one state vector per scenario,
-``y = (x1, x2, x3, x4, x5, z0, X1, X2, X3)``: the 5-state simulation plant (27), the integral
-state z0 of (17) and the Chen state X of (28) that generates the reference, so the reference
-and its exact derivatives are available at every controller sample without stored arrays.
+The carry packs one state vector per scenario, ``y = (plant states…, z0, X1, X2, X3)``: the
+plant's states (``SimConfig.plant``: the 5-state simulation plant (27), x1..x5, or the 6-state
+physical plant of :mod:`ehajax.physical`, x1, x2, P1, P2, x4, x5), the integral state z0 of (17)
+and the Chen state X of (28) that generates the reference, so the reference and its exact
+derivatives are available at every controller sample without stored arrays.  The controller
+reads (x1, x2, x3, x4) on either plant, x3 = P1 − P2 on the physical one.
 The controller is sampled every ``control_every`` plant steps and its output held (ZOH);
 ``control_every = 1`` is the continuous-time law at the plant step.
 """
@@ -23,6 +25,7 @@ from .disturbance import Disturbance
 from .gains import Gains
 from .metrics import Accumulator, Metrics
 from .params import FrictionParams, PlantParams
+from .physical import N_PHYSICAL, HydraulicParams, centre_state, physical_rates, relieve
 from .sensor import MeasurementNoise
 from .plant import FRICTION_MODES, simulation_rates
 from .reference import ChenParams, chen_rates, pick_axis, reference_derivatives
@@ -39,9 +42,12 @@ __all__ = [
     "stack_scenarios",
     "batch_in_axes",
     "N_STATE",
+    "PLANTS",
 ]
 
-N_STATE = 9  # x1..x5, z0, X1..X3
+N_STATE = 9  # paper plant: x1..x5, z0, X1..X3 (physical plant: 10)
+#: Plant models of ``SimConfig.plant``: name → number of plant states.
+PLANTS = {"paper": 5, "physical": N_PHYSICAL}
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 
 
@@ -54,7 +60,8 @@ class SimConfig:
         dt: plant RK4 step [s].
         control_every: plant steps per controller sample (ZOH).  With dt = 1e-5,
             ``control_every = 10`` is a 10 kHz digital controller.
-        friction: ``"off"``, ``"hard"`` (Karnopp + Stribeck) or ``"smooth"``.
+        friction: ``"off"``, ``"hard"`` (Karnopp + Stribeck) or ``"smooth"`` (on the physical
+            plant ``"smooth"`` also rounds its contacts, see :mod:`ehajax.physical`).
         u_max: current limit [A], or ``None`` for no limit.
         dtype: ``"float32"`` or ``"float64"`` (float64 needs ``jax_enable_x64``).
         record_every: plant steps between recorded trajectory samples (a multiple of
@@ -70,6 +77,8 @@ class SimConfig:
             paper's continuous law sampled; 1 = a real controller that measures, computes,
             and writes its output at the next tick).  The first ``delay`` periods apply the
             command computed at t = 0.
+        plant: ``"paper"`` (the simulation plant (27), the default) or ``"physical"`` (two
+            chamber pressures, reverse flow, cavitation, end stops: :mod:`ehajax.physical`).
     """
 
     T: float = 1.0
@@ -84,6 +93,7 @@ class SimConfig:
     checkpoint: bool = False
     pressure_margin: float = 0.9
     delay: int = 0
+    plant: str = "paper"
 
     def __post_init__(self):
         for name in ("T", "dt", "max_position", "max_pressure_ratio", "pressure_margin"):
@@ -94,6 +104,8 @@ class SimConfig:
             raise ValueError(f"SimConfig.control_every must be an int >= 1, got {self.control_every!r}")
         if not (isinstance(self.delay, int) and self.delay >= 0):
             raise ValueError(f"SimConfig.delay must be an int >= 0 (controller samples), got {self.delay!r}")
+        if self.plant not in PLANTS:
+            raise ValueError(f"SimConfig.plant must be one of {tuple(PLANTS)}, got {self.plant!r}")
         if self.friction not in FRICTION_MODES:
             raise ValueError(f"SimConfig.friction must be one of {FRICTION_MODES}, got {self.friction!r}")
         if self.u_max is not None and not (np.isfinite(self.u_max) and self.u_max > 0):
@@ -157,13 +169,16 @@ class Scenario:
         plant: plant parameters, including the disturbance M.
         friction: friction parameters (used unless ``SimConfig.friction == "off"``).
         chen: Chen parameters and amplitude scale.
-        x0: initial plant state, shape (5,), or ``None`` for (r(0), ṙ(0), 0, 0, 0).
+        x0: initial plant state, shape (5,) (paper plant) or (6,) (physical), or ``None``
+            for x1 = r(0), x2 = ṙ(0), x3 = 0 (P1 = P2 = (Ps + Pt)/2), spool at rest at 0.
         z0: initial integral state [m·s].
         model: the controller's model of the plant (a21, a22, b̄2, α, β, γ, Ps, Ka, τ in
             (16)–(24)), or ``None`` for the plant itself.  A robustness study perturbs
             ``plant`` and keeps ``model`` nominal.
         disturbance: time-varying disturbance on top of ``plant.M``, or ``None``.
         noise: measurement noise on x1..x4 as the controller reads them, or ``None``.
+        hydraulics: the physical plant's own parameters (used only with
+            ``SimConfig.plant == "physical"``).
     """
 
     chen0: Any
@@ -176,12 +191,13 @@ class Scenario:
     model: PlantParams | None = None
     disturbance: Disturbance | None = None
     noise: MeasurementNoise | None = None
+    hydraulics: HydraulicParams = HydraulicParams()
 
     def __post_init__(self):
         require(self, "chen0", lambda v: v.shape[-1:] == (3,), "of shape (..., 3)")
         require(self, "axis", lambda v: np.isin(v, (0, 1, 2)), "0, 1 or 2 (x, y, z)")
         if self.x0 is not None:
-            require(self, "x0", lambda v: v.shape[-1:] == (5,), "of shape (..., 5)")
+            require(self, "x0", lambda v: v.shape[-1:] in ((5,), (N_PHYSICAL,)), "of shape (..., 5) or (..., 6)")
         require(self, "z0", lambda v: np.ones_like(v, bool), "finite")
 
 
@@ -189,8 +205,10 @@ class Scenario:
 class Trajectory:
     """Recorded samples, leading axis time (after any batch axis).
 
-    Attributes: t [s]; x (…, 5) plant state; z0 [m·s]; ref (…, 4) = (r, ṙ, r̈, r⃛);
-    u [A] (the current held over the following step); s sliding variable [m/s³].
+    Attributes: t [s]; x (…, 5) = (x1, x2, x3, x4, x5) on either plant (x3 = P1 − P2 on the
+    physical one); z0 [m·s]; ref (…, 4) = (r, ṙ, r̈, r⃛); u [A] (the current held over the
+    following step); s sliding variable [m/s³]; pressures (…, 2) = (P1, P2) [Pa] on the
+    physical plant, ``None`` on the paper's.
     """
 
     t: Any
@@ -199,6 +217,7 @@ class Trajectory:
     ref: Any
     u: Any
     s: Any
+    pressures: Any = None
 
 
 @pytree_dataclass
@@ -221,19 +240,33 @@ def _axpy(y, h, k):
 
 
 def _tracking_error(y, sc: Scenario):
-    """e = x1 − r [m] of the tuple state ``y`` (r from the Chen state y[6:9])."""
-    return y[0] - sc.chen.scale * pick_axis(sc.axis, *y[6:9])
+    """e = x1 − r [m] of the tuple state ``y`` (r from the Chen state, its last three entries)."""
+    return y[0] - sc.chen.scale * pick_axis(sc.axis, *y[-3:])
+
+
+def _load_pressure(y):
+    """x3 [Pa] of the tuple state: the paper plant's state, or P1 − P2 (10 entries: physical)."""
+    return y[2] - y[3] if len(y) == N_PHYSICAL + 4 else y[2]
+
+
+def _measured(y):
+    """(x1, x2, x3, x4), what the controller reads, of the tuple state ``y`` on either plant."""
+    return (y[0], y[1], _load_pressure(y), y[4] if len(y) == N_PHYSICAL + 4 else y[3])
 
 
 def _rates(y, u, sc: Scenario, mode: str, M=None, e_noise=None):
-    """The 9 rates of the tuple state ``y``: plant (27), z0' = x1 − r (17), Chen (28).
+    """The rates of the tuple state ``y``: the plant ((27), or the physical plant when ``y`` has
+    its 6 states), z0' = x1 − r (17), Chen (28).
 
     ``M`` [N] replaces ``sc.plant.M`` (the disturbance at this instant); ``e_noise`` [m] is the
     held measurement noise of x1: the controller integrates the error it measures.
     """
     e = _tracking_error(y, sc)
-    return (*simulation_rates(*y[:5], u, sc.plant, sc.friction, mode, M),
-            e if e_noise is None else e + e_noise, *chen_rates(*y[6:9], sc.chen))
+    if len(y) == N_PHYSICAL + 4:  # the relief valves are integrated apart (_rk4)
+        plant = physical_rates(*y[:N_PHYSICAL], u, sc.plant, sc.hydraulics, sc.friction, mode, M, relief=False)
+    else:
+        plant = simulation_rates(*y[:5], u, sc.plant, sc.friction, mode, M)
+    return (*plant, e if e_noise is None else e + e_noise, *chen_rates(*y[-3:], sc.chen))
 
 
 def _disturbance(sc: Scenario, t):
@@ -242,8 +275,8 @@ def _disturbance(sc: Scenario, t):
 
 
 def closed_loop_field(y, u, sc: Scenario, mode: str, t=0.0):
-    """ẏ of the packed state ``y`` (…, 9) under held current u at time t [s]: plant (27),
-    z0' = x1 − r (17), Chen (28)."""
+    """ẏ of the packed state ``y`` under held current u at time t [s]: shape (…, 9) for the
+    paper plant (27), (…, 10) for the physical one; z0' = x1 − r (17), Chen (28)."""
     return jnp.stack(_rates(_unstack(y), u, sc, mode, _disturbance(sc, t)), -1)
 
 
@@ -260,7 +293,10 @@ def _rk4(y, u, sc, mode, dt, t, e_noise):
     k2 = f(_axpy(y, 0.5 * dt, k1))
     k3 = f(_axpy(y, 0.5 * dt, k2))
     k4 = f(_axpy(y, dt, k3))
-    return tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+    y = tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+    if len(y) == N_PHYSICAL + 4:  # then the physical plant's stiff relief valves, exactly (Lie splitting)
+        y = (y[0], y[1], *relieve(y[0], y[2], y[3], sc.plant, sc.hydraulics, dt), *y[4:])
+    return y
 
 
 def _cast(tree, dtype):
@@ -272,12 +308,13 @@ def _cast(tree, dtype):
 
 
 def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
-    """(u, s, u_over) at packed state ``y`` (9,): the sampled law (24) on the measured x1..x4
-    (``y`` plus ``noise``, shape (4,)) with the controller's model, clipped to u_max, and how
-    far the command exceeded the limit [A]."""
-    ref = reference_derivatives(y[6:9], sc.axis, sc.chen)
-    x = y[:4] if noise is None else y[:4] + noise
-    u, s = control(x, y[5], ref, sc.plant if sc.model is None else sc.model, g)
+    """(u, s, u_over) at the tuple state ``y``: the sampled law (24) on the measured x1..x4
+    (plus ``noise``, shape (4,)) with the controller's model, clipped to u_max, and how far the
+    command exceeded the limit [A]."""
+    ref = reference_derivatives(jnp.stack(y[-3:]), sc.axis, sc.chen)
+    x = jnp.stack(_measured(y))
+    x = x if noise is None else x + noise
+    u, s = control(x, y[-4], ref, sc.plant if sc.model is None else sc.model, g)
     if cfg.u_max is None:
         return u, s, jnp.zeros_like(u)
     return jnp.clip(u, -cfg.u_max, cfg.u_max), s, jnp.maximum(jnp.abs(u) - cfg.u_max, 0.0)
@@ -302,15 +339,21 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     per_rec = (cfg.record_every // cfg.control_every) if cfg.record_every else n_ctrl
     n_rec = n_ctrl // per_rec
 
+    n_plant = PLANTS[cfg.plant]
     X0 = sc.chen0
     ref0 = reference_derivatives(X0, sc.axis, sc.chen)
     if sc.x0 is None:
         zero = jnp.zeros((), dtype)
-        x0 = jnp.stack([ref0[0], ref0[1], zero, zero, zero])
+        if cfg.plant == "physical":
+            x0 = jnp.stack([jnp.asarray(v, dtype) for v in centre_state(sc.plant, sc.hydraulics, ref0[0], ref0[1])])
+        else:
+            x0 = jnp.stack([ref0[0], ref0[1], zero, zero, zero])
     else:
         x0 = sc.x0
+        if x0.shape[-1] != n_plant:
+            raise ValueError(f"Scenario.x0 has {x0.shape[-1]} states; the {cfg.plant} plant has {n_plant}")
     y0 = jnp.concatenate([x0, jnp.reshape(sc.z0, (1,)), X0])
-    u0, s0, _ = _controller(y0, sc, g, cfg)
+    u0, s0, _ = _controller(_unstack(y0), sc, g, cfg)
     limit = None if cfg.u_max is None else cfg.u_max * (1 - 1e-6)
     ps_bound = cfg.max_pressure_ratio
 
@@ -321,18 +364,19 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         ok = (
             jnp.isfinite(sum(y_new))
             & (jnp.abs(y_new[0]) <= cfg.max_position)
-            & (jnp.abs(y_new[2]) <= ps_bound * sc.plant.Ps)
+            & (jnp.abs(_load_pressure(y_new)) <= ps_bound * sc.plant.Ps)
         )
         diverged = acc.diverged | ~ok
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
         k = k + 1
-        acc = acc.step(k * dt, _tracking_error(y_new, sc), jnp.abs(y_new[2]) / sc.plant.Ps, cfg.pressure_margin, diverged)
+        acc = acc.step(k * dt, _tracking_error(y_new, sc), jnp.abs(_load_pressure(y_new)) / sc.plant.Ps,
+                       cfg.pressure_margin, diverged, y_new[0], y_new[2:4] if n_plant == N_PHYSICAL else None)
         return (y_new, k, u, e_noise, acc), None
 
     def control_step(carry, _):
         y, k, u_prev, queue, acc = carry
         noise = None if sc.noise is None else sc.noise.sample(k // cfg.control_every)
-        u, _, u_over = _controller(jnp.stack(y), sc, g, cfg, noise)
+        u, _, u_over = _controller(y, sc, g, cfg, noise)
         if cfg.delay:  # apply the oldest queued command, queue this one
             u, queue = queue[0], queue[1:] + (u,)
         e_noise = None if noise is None else noise[0]
@@ -354,7 +398,8 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
         return carry, (jnp.stack(carry[0]), carry[1])
 
-    carry0 = (_unstack(y0), jnp.zeros((), jnp.int32), u0, (u0,) * cfg.delay, Accumulator.zeros(dtype))
+    carry0 = (_unstack(y0), jnp.zeros((), jnp.int32), u0, (u0,) * cfg.delay,
+              Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL))
     (yN, kN, uN, _, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt)
     traj = None
@@ -362,9 +407,11 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         ys, ks = rec
         ys = jnp.concatenate([y0[None], ys])
         t = jnp.concatenate([jnp.zeros((1,), dtype), ks.astype(dtype) * dt])
-        refs = jax.vmap(lambda y: reference_derivatives(y[6:9], sc.axis, sc.chen))(ys)
-        us, ss = jax.vmap(lambda y: _controller(y, sc, g, cfg)[:2])(ys)
-        traj = Trajectory(t=t, x=ys[:, :5], z0=ys[:, 5], ref=refs, u=us, s=ss)
+        refs = jax.vmap(lambda y: reference_derivatives(y[-3:], sc.axis, sc.chen))(ys)
+        us, ss = jax.vmap(lambda y: _controller(_unstack(y), sc, g, cfg)[:2])(ys)
+        xs = jnp.stack(_measured(_unstack(ys)) + (ys[:, n_plant - 1],), -1)  # (x1, x2, x3, x4, x5)
+        traj = Trajectory(t=t, x=xs, z0=ys[:, n_plant], ref=refs, u=us, s=ss,
+                          pressures=ys[:, 2:4] if n_plant == N_PHYSICAL else None)
     return Result(metrics=metrics, trajectory=traj)
 
 

@@ -26,6 +26,9 @@ METRIC_NAMES = (
     "frac_u_limit",
     "u_over_ms",
     "x3_over_ms",
+    "max_abs_x1",
+    "min_chamber_pressure",
+    "max_chamber_pressure",
     "diverged",
 )
 
@@ -44,18 +47,30 @@ class Accumulator:
     sum_u_over2: float
     sum_x3_over2: float
     diverged: bool
+    max_x1: float = 0.0
+    min_p: float | None = None  # chamber pressures: physical plant only
+    max_p: float | None = None
 
     @staticmethod
-    def zeros(dtype) -> "Accumulator":
+    def zeros(dtype, pressures: bool = False) -> "Accumulator":
         z = jnp.zeros((), dtype)
-        return Accumulator(z, z, z, z, z, z, z, z, z, jnp.zeros((), bool))
+        p = (jnp.full((), jnp.inf, dtype), jnp.full((), -jnp.inf, dtype)) if pressures else (None, None)
+        return Accumulator(z, z, z, z, z, z, z, z, z, jnp.zeros((), bool), z, *p)
 
-    def step(self, t, e, x3_ratio, x3_margin, diverged) -> "Accumulator":
-        """Add one plant step: time t [s], error e [m], |x3|/Ps and its allowed bound, divergence."""
+    def step(self, t, e, x3_ratio, x3_margin, diverged, x1=0.0, pressures=None) -> "Accumulator":
+        """Add one plant step: time t [s], error e [m], |x3|/Ps and its allowed bound, divergence,
+        piston position x1 [m] and, on the physical plant, the chamber pressures (P1, P2) [Pa]."""
         ae = jnp.abs(e)
         over = jnp.maximum(x3_ratio - x3_margin, 0.0)
+        if pressures is not None:
+            lo, hi = jnp.minimum(*pressures), jnp.maximum(*pressures)
+            extra = {"min_p": jnp.minimum(self.min_p, lo), "max_p": jnp.maximum(self.max_p, hi)}
+        else:
+            extra = {}
         return dataclasses.replace(
             self,
+            max_x1=jnp.maximum(self.max_x1, jnp.abs(x1)),
+            **extra,
             sum_e2=self.sum_e2 + e * e,
             max_e=jnp.maximum(self.max_e, ae),
             sum_te=self.sum_te + t * ae,
@@ -88,6 +103,9 @@ class Accumulator:
             frac_u_limit=self.n_limit / n_steps,
             u_over_ms=self.sum_u_over2 / n_steps,
             x3_over_ms=self.sum_x3_over2 / n_steps,
+            max_abs_x1=self.max_x1,
+            min_chamber_pressure=self.min_p,
+            max_chamber_pressure=self.max_p,
             diverged=self.diverged,
         )
 
@@ -109,6 +127,9 @@ class Metrics:
             max(|u_cmd| − u_max, 0) [A²] (0 without a limit): asking for too much current.
         x3_over_ms: mean square of max(|x3|/Ps − pressure_margin, 0) [-]: pressure near supply.
             Both are mean squares, not RMS, so their gradient is finite where they are 0.
+        max_abs_x1: max |x1| [m] (how far the piston travels; the physical plant's end stops).
+        min_chamber_pressure, max_chamber_pressure: min and max of P1, P2 over the run [Pa]
+            (physical plant; ``None`` on the paper plant, which has no chamber pressures).
         diverged: state became non-finite or left the bounds; the state is frozen from then on,
             so every metric stays finite.
     """
@@ -123,11 +144,14 @@ class Metrics:
     frac_u_limit: float
     u_over_ms: float
     x3_over_ms: float
-    diverged: bool
+    max_abs_x1: float = 0.0
+    min_chamber_pressure: float | None = None
+    max_chamber_pressure: float | None = None
+    diverged: bool = False
 
     def as_dict(self) -> dict:
-        """Plain Python values (lists for batches)."""
-        return {k: np.asarray(getattr(self, k)).tolist() for k in METRIC_NAMES}
+        """Plain Python values (lists for batches); metrics the plant has not are left out."""
+        return {k: np.asarray(getattr(self, k)).tolist() for k in METRIC_NAMES if getattr(self, k) is not None}
 
 
 def aggregate(m: Metrics) -> dict:
@@ -139,7 +163,10 @@ def aggregate(m: Metrics) -> dict:
     div = np.asarray(m.diverged, bool).reshape(-1)
     out = {"n": int(div.size), "n_diverged": int(div.sum())}
     ok = ~div
-    for k in ("rms_error", "max_error", "u_tv", "u_rms", "max_x3_over_Ps", "frac_u_limit"):
+    for k in ("rms_error", "max_error", "u_tv", "u_rms", "max_x3_over_Ps", "frac_u_limit", "max_abs_x1",
+              "min_chamber_pressure", "max_chamber_pressure"):
+        if getattr(m, k) is None:
+            continue
         v = np.asarray(getattr(m, k), np.float64).reshape(-1)[ok]
         out[k] = (
             {"mean": float(v.mean()), "p50": float(np.percentile(v, 50)),

@@ -33,9 +33,25 @@ def test_simulate_grad_plot_and_config(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+def test_simulate_on_the_physical_plant_reports_chamber_pressures_and_travel(tmp_path, capsys):
+    out, png = tmp_path / "m.json", tmp_path / "p.png"
+    rc = main(["simulate", "--plant", "physical", "--T", "0.2", "--friction", "hard", "--control-rate", "10000",
+               "--u-max", "--M", "3000", "--json", str(out), "--plot", str(png)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert d["settings"]["plant"] == "physical" and d["settings"]["hydraulics"]["Vt"] > 0
+    assert 0 <= d["min_chamber_pressure"] < d["max_chamber_pressure"] <= 1.03e7 * 1.001
+    assert 0 < d["max_abs_x1"] <= 0.101
+    assert "chamber pressures" in capsys.readouterr().out
+    assert png.stat().st_size > 10_000
+    rc = main(["simulate", "--T", "0.02", "--json", str(out)])  # the paper plant: travel, no chambers
+    d = json.loads(out.read_text())
+    assert d["max_abs_x1"] > 0 and "min_chamber_pressure" not in d and d["settings"]["plant"] == "paper"
+
+
 @pytest.mark.parametrize(
     "args",
-    [["simulate", "--T", "-1"], ["simulate", "--T", "nan"], ["simulate", "--dt", "abc"], ["simulate", "--eigs", "1,2"],
+    [["simulate", "--plant", "real"], ["simulate", "--T", "-1"], ["simulate", "--T", "nan"], ["simulate", "--dt", "abc"], ["simulate", "--eigs", "1,2"],
      ["simulate", "--eigs=1,-2,-3"], ["simulate", "--eigs=-1,-2,-3", "--k0", "5"], ["simulate", "--k4", "-5"],
      ["simulate", "--phi", "0"], ["simulate", "--switch", "bang"], ["simulate", "--axis", "w"],
      ["simulate", "--chen-start", "1,2"], ["simulate", "--control-rate", "30000"], ["simulate", "--u-max", "-0.01"],

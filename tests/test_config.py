@@ -16,13 +16,21 @@ def test_control_rate_and_raw_gains():
     assert s.gains.k1 == 1760.0
 
 
+def test_physical_plant_and_its_hydraulics():
+    s = config_from_dict({"sim": {"plant": "physical"}, "hydraulics": {"Vt": 9e-5, "stroke": 0.08}})
+    assert s.sim.plant == "physical" and s.hydraulics.Vt == 9e-5 and s.hydraulics.stroke == 0.08
+    assert config_from_dict({}).sim.plant == "paper"
+
+
 @pytest.mark.parametrize(
     "d,msg",
     [({"plnat": {}}, "unknown config table"), ({"plant": {"mass": 3}}, "unknown key"),
      ({"plant": {"m": "heavy"}}, "must be a number"), ({"controller": {"eigs": [-1, -2, -3], "k0": 1}}, "not both"),
      ({"reference": {"axis": "w"}}, "axis"), ({"reference": {"chen_start": [1, 2]}}, "chen_start"),
      ({"sim": {"precision": "f16"}}, "precision"), ({"sim": {"control_rate": 3e4}}, "whole number"),
-     ({"controller": {"eigs": [1, -2, -3]}}, "Hurwitz")],
+     ({"controller": {"eigs": [1, -2, -3]}}, "Hurwitz"), ({"sim": {"plant": "real"}}, "plant must be one of"),
+     ({"hydraulics": {"bulk": 1e9}}, "unknown key"), ({"hydraulics": {"k_stop": -1.0}}, "k_stop"),
+     ({"sim": {"plant": "physical"}, "hydraulics": {"stroke": 0.3}}, "stroke")],
 )
 def test_bad_config(d, msg):
     with pytest.raises(ValueError, match=msg):

@@ -106,6 +106,24 @@ def test_sweep_writes_summary_csv_figures_and_throughput(reference_run):
     assert run["simulated_trajectory_s"] == pytest.approx(2 * (12 + 10 * 4) * 2 * 0.05)  # 4 samples x 10 FD runs
 
 
+def test_physical_plant_sweep_reports_chambers_and_travel(spec, reference_run, tmp_path):
+    _eha(_args(spec, tmp_path, "--plant", "physical", "--sensitivity-samples", "0", samples=4))
+    s = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in summary"))
+    assert s["digital"]["plant"] == "physical"
+    for t in s["tables"].values():
+        assert 0 <= t["min_chamber_pressure_MPa"] <= t["max_chamber_pressure_MPa"] <= 10.3 * 1.001
+        assert 0 < t["max_abs_x1_mm"]["worst"] <= 101.0
+    rows = [r.split(",") for r in (tmp_path / "samples.csv").read_text().splitlines()]
+    i = rows[0].index("min_chamber_pressure_MPa")
+    assert all(r[i] != "" for r in rows[1:])
+    assert "physical plant" in (tmp_path / "summary.md").read_text()
+    # the paper plant's run has travel but no chamber pressures: empty cells, null in the summary
+    ref = [r.split(",") for r in (reference_run[0] / "samples.csv").read_text().splitlines()]
+    assert all(r[i] == "" for r in ref[1:]) and all(r[ref[0].index("max_abs_x1_mm")] != "" for r in ref[1:] if r[ref[0].index("diverged")] == "0")
+    paper = json.loads((reference_run[0] / "summary.json").read_text())
+    assert all(t["min_chamber_pressure_MPa"] is None for t in paper["tables"].values())
+
+
 def test_same_seed_same_numbers_other_seed_other_numbers(spec, reference_run, tmp_path):
     _eha(_args(spec, tmp_path / "a"))
     _same(reference_run[0], tmp_path / "a")

@@ -217,6 +217,19 @@ def test_tune_with_a_computation_delay_trains_and_validates_with_it(tiny_table, 
     assert paper[1] != paper[0]  # the same held-out cases, run with the delay
 
 
+def test_tune_validates_on_the_physical_plant_when_asked(tiny_table, tmp_path):
+    rc = main(["tune", "--method", "cem", "--iters", "1", "--segments", "1", "--segment-length", "0.02",
+               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--plant", "physical",
+               "--chattering-budgets", "inf", "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    prov = load(tmp_path / "gains.json")["provenance"]
+    assert prov["heldout"]["plant"] == "physical" and prov["train"]["plant"] == "paper"
+    assert "On the physical plant" in (tmp_path / "validation.md").read_text()
+    paper = [json.loads((d / "validation.json").read_text())[0]["results"]["paper placed (sign)"]["rms_mean"]
+             for d in (tiny_table, tmp_path)]
+    assert paper[1] != paper[0]  # the same held-out cases, another plant
+
+
 def test_gains_json_round_trips(tiny_table):
     text = (tiny_table / "gains.json").read_text()
     d = load(tiny_table / "gains.json")

@@ -93,6 +93,18 @@ def forward_table(quick: bool, progress) -> list[dict]:
     return rows
 
 
+def plant_table(quick: bool, progress, B: int = 1024) -> dict:
+    """Forward cost of the paper plant (27) and the physical plant side by side (validation
+    setting, float32, batch B), each the best of its repeats, alternating so both see the same load."""
+    n = 2000 if quick else 20000
+    kw = dict(control_every=10, friction="hard", u_max=0.01)
+    rows = {p: _forward(B, n, "float32", {**kw, "plant": p}) for p in ("paper", "physical")}
+    progress(f"plants at B={B}: paper {rows['paper']['ns_per_traj_step']:.1f}, physical "
+             f"{rows['physical']['ns_per_traj_step']:.1f} ns/traj-step")
+    return {"batch": B, "rows": rows,
+            "physical_over_paper": rows["physical"]["ns_per_traj_step"] / rows["paper"]["ns_per_traj_step"]}
+
+
 def _tuning_objective(cfg):
     """``eha tune``'s objective (eigenvalue space, penalised cost, mean) with the scenarios as an
     argument, so a sharded batch stays sharded inside the compiled program."""
@@ -209,6 +221,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
     fwd = forward_table(quick, progress)
+    plants = plant_table(quick, progress)
     grad = gradient_table(quick, progress)
     base = baselines(quick, progress)
     steps = step_size_study(quick, progress)
@@ -223,6 +236,8 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "grad_over_forward": grad["modes"][best_mode]["over_forward"],
         "grad_peak_mem_gib": grad["modes"][best_mode]["peak_mem_gib_1e5x256"],
         "compile_s": max(r["compile_s"] for r in fwd),
+        "physical_ns_per_traj_step": plants["rows"]["physical"]["ns_per_traj_step"],
+        "physical_over_paper": plants["physical_over_paper"],
     }
     met = {k: (head[k] <= v if op == "<=" else head[k] >= v) for k, (op, v) in TARGETS.items()}
     return {
@@ -230,7 +245,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "targets": {k: {"target": f"{op} {v:g}", "met": met[k]} for k, (op, v) in TARGETS.items()},
         "quick": quick, "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0,
-        "forward": fwd, "gradient": grad, "baselines": base, "step_size": steps,
+        "forward": fwd, "plants": plants, "gradient": grad, "baselines": base, "step_size": steps,
     }
 
 
@@ -254,6 +269,13 @@ def markdown(r: dict) -> str:
     for f in r["forward"]:
         lines.append(f"| {f['dtype']} | {f['batch']} | {f['steps']} | {f['ns_per_traj_step']:.2f} | "
                      f"{f['traj_s_per_s']:.1f} | {f['compile_s']:.2f} |")
+    pl = r.get("plants")
+    if pl:
+        lines += ["", f"## Plants (same setting, float32, batch {pl['batch']})", "",
+                  "| plant | ns / traj-step | traj-s / s |", "|---|---|---|"]
+        for name, f in pl["rows"].items():
+            lines.append(f"| {name} | {f['ns_per_traj_step']:.2f} | {f['traj_s_per_s']:.1f} |")
+        lines.append(f"\nThe physical plant costs {pl['physical_over_paper']:.2f}× the paper plant per trajectory-step.")
     g = r["gradient"]
     lines += ["", f"## Gradient of the tuning objective w.r.t. {', '.join(g['parameters'])} (log space; "
               f"{g['batch']} trajectories, {g['steps']} steps; memory for 1e5 steps)", "", "| mode | time / forward | peak memory GiB | max rel. diff vs jacfwd |",

@@ -47,6 +47,9 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--u-max", type=float, nargs="?", const=0.01, metavar="A",
                    help="current limit [A]; bare flag = 0.01 (default: no limit)")
     p.add_argument("--precision", choices=("f32", "f64"), help="float precision (default f32)")
+    p.add_argument("--plant", choices=("paper", "physical"),
+                   help="plant model: paper = (27), physical = two chambers, reverse flow, cavitation, end stops "
+                        "(default paper)")
 
 
 def _copy_given(a, table: dict, names) -> None:
@@ -57,7 +60,7 @@ def _copy_given(a, table: dict, names) -> None:
 def _sim_overrides(a, d: dict) -> None:
     _copy_given(a, d.setdefault("plant", {}), ("M",))
     sim = d.setdefault("sim", {})
-    _copy_given(a, sim, ("T", "dt", "u_max", "precision", "control_rate"))
+    _copy_given(a, sim, ("T", "dt", "u_max", "precision", "control_rate", "plant"))
     if a.friction is not None:
         sim["friction"] = {"on": "hard"}.get(a.friction, a.friction)
 
@@ -153,6 +156,9 @@ def _parser() -> argparse.ArgumentParser:
                         "rev = reverse mode with checkpointing")
     t.add_argument("--dt", type=float, default=5e-5, help="training plant step [s] (default 5e-5)")
     t.add_argument("--heldout-segments", type=int, default=10, help="held-out Chen segments (each on x, y, z)")
+    t.add_argument("--plant", choices=("paper", "physical"), default="paper",
+                   help="plant of the held-out validation (training always runs the paper plant (27), the "
+                        "controller's design model; default paper)")
     t.add_argument("--delay", type=int, default=0, metavar="N",
                    help="computation delay of the controller in samples, in training and validation (default 0)")
     t.add_argument("--seed", type=int, default=0)
@@ -208,6 +214,8 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--uncertainty", default="configs/uncertainty.toml", metavar="SPEC.toml",
                    help="uncertainty spec (default configs/uncertainty.toml)")
     w.add_argument("--seed", type=int, default=0, help="seed of the samples, segments and noise (default 0)")
+    w.add_argument("--plant", choices=("paper", "physical"),
+                   help="plant model of the runs (default: the spec's [digital] plant, else paper)")
     w.add_argument("--out", default="results/sweep", help="output folder (default results/sweep)")
     w.add_argument("--chunk", type=int, help="samples per chunk (default: sized to memory, at most 512)")
     w.add_argument("--sensitivity-samples", type=int, default=256, metavar="K",
@@ -287,13 +295,15 @@ def _simulate(a) -> int:
     if a.plot:
         sim = sim.recording(sim.n_steps // 2000)  # about 2000 samples for the figure
     sc = eh.Scenario(chen0=jnp.asarray(setup.chen_start), axis=setup.axis, plant=setup.plant,
-                     friction=setup.friction, chen=setup.chen)
+                     friction=setup.friction, chen=setup.chen, hydraulics=setup.hydraulics)
     res = eh.simulate(setup.gains, sc, sim)
     out = res.metrics.as_dict()
     out["gains"] = gains_json(setup.gains)
     out["eigenvalues"] = eigs_json(eh.eigenvalues(setup.gains, setup.plant))
     out["settings"] = {"axis": "xyz"[setup.axis], "chen_start": list(setup.chen_start), "M": float(setup.plant.M),
-                       **{k: getattr(sim, k) for k in ("T", "dt", "control_every", "friction", "u_max", "dtype")}}
+                       **{k: getattr(sim, k) for k in ("T", "dt", "control_every", "friction", "u_max", "dtype", "plant")}}
+    if sim.plant == "physical":
+        out["settings"]["hydraulics"] = dataclasses.asdict(setup.hydraulics)
     if a.grad:
         g_smooth = setup.gains.replace(switch="tanh")
         grad = jax.jit(jax.grad(lambda g: eh.rollout(g, sc, dataclasses.replace(sim, record_every=0)).metrics.mse))(g_smooth)
@@ -304,12 +314,16 @@ def _simulate(a) -> int:
     if a.plot:
         from tuning.plots import tracking_figure
 
-        tracking_figure(a.plot, [(f"{setup.gains.switch}, axis {'xyz'[setup.axis]}", res.trajectory)],
-                        f"eha simulate: RMS error {1e3 * out['rms_error']:.3f} mm")
+        tracking_figure(a.plot, [(f"{setup.gains.switch}, axis {'xyz'[setup.axis]}, {sim.plant} plant", res.trajectory)],
+                        f"eha simulate: RMS error {1e3 * out['rms_error']:.3f} mm", supply=float(setup.plant.Ps),
+                        stroke=float(setup.hydraulics.stroke))
     if a.json:
         atomic_write_json(a.json, out)
     print(f"rms_error {1e3 * out['rms_error']:.4f} mm  max_error {1e3 * out['max_error']:.4f} mm  "
-          f"u_rms {1e3 * out['u_rms']:.3f} mA  diverged {out['diverged']}")
+          f"u_rms {1e3 * out['u_rms']:.3f} mA  max|x1| {1e3 * out['max_abs_x1']:.2f} mm  diverged {out['diverged']}")
+    if sim.plant == "physical":
+        print(f"chamber pressures {1e-6 * out['min_chamber_pressure']:.4f} .. {1e-6 * out['max_chamber_pressure']:.4f} MPa "
+              f"(supply {1e-6 * float(setup.plant.Ps):.2f} MPa)")
     if a.grad:
         print("grad_mse (tanh loop): " + "  ".join(f"{k} {v:.4e}" for k, v in out["grad_mse"].items()))
         verdict = "useful" if out["tangent_growth_per_s"] <= eh.SMOOTH_GROWTH else "NOT useful (relay-like loop)"
@@ -353,7 +367,7 @@ def _tune(a) -> int:
                      budgets=tuple(float(b.real) if isinstance(b, complex) else float(b) for b in a.chattering_budgets),
                      phi0=a.phi0, branch=a.branch, train_friction=a.train_friction, warm_iters=a.warm_iters, estimator=a.estimator,
                      surrogate=not a.no_surrogate, continuation=a.continuation, population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
-                     heldout_segments=a.heldout_segments, delay=a.delay)
+                     heldout_segments=a.heldout_segments, delay=a.delay, plant=a.plant)
     import ehajax as eh
 
     setup = eh.config_from_dict(d)
@@ -447,9 +461,13 @@ def _sweep(a) -> int:
 
     distributed.initialize(a.coordinator, a.num_processes, a.process_id, auto=a.distributed)
     from tuning.sweep import SweepSettings, resolve_gains, run_sweep
-    from tuning.uncertainty import load_spec
+    import ehajax as eh
+    from tuning.uncertainty import spec_from_dict
 
-    spec = load_spec(a.uncertainty)
+    d = eh.read_toml(a.uncertainty, "uncertainty spec")
+    if a.plant is not None:  # into the spec itself, so the manifest and summary record it
+        d.setdefault("digital", {})["plant"] = a.plant
+    spec = spec_from_dict(d)
     sources = resolve_gains(a.gains, a.row)
     settings = SweepSettings(samples=a.samples, seed=a.seed, chunk=a.chunk, sensitivity_samples=a.sensitivity_samples,
                              sensitivity_step=a.sensitivity_step)

@@ -13,19 +13,25 @@ from .io import atomic_savefig  # noqa: E402
 __all__ = ["tracking_figure", "sweep_figures"]
 
 
-def tracking_figure(path, runs, title: str) -> None:
-    """Reference and position, error, control current; one column per run.
+def tracking_figure(path, runs, title: str, supply: float | None = None, stroke: float | None = None) -> None:
+    """Reference and position, error, control current; one column per run.  Runs on the
+    physical plant (``Trajectory.pressures``) get a fourth row: P1 and P2 against time, with
+    the supply pressure ``supply`` [Pa] and tank drawn when given; ``stroke`` [m] draws the end stops.
 
     Args:
         runs: list of ``(label, Trajectory)``.
     """
-    fig, axes = plt.subplots(3, len(runs), figsize=(6 * len(runs), 8), sharex=True, squeeze=False)
+    rows = 4 if any(tr.pressures is not None for _, tr in runs) else 3
+    fig, axes = plt.subplots(rows, len(runs), figsize=(6 * len(runs), 2.7 * rows), sharex=True, squeeze=False)
     for j, (label, tr) in enumerate(runs):
         t = np.asarray(tr.t)
         r, x1 = np.asarray(tr.ref[:, 0]), np.asarray(tr.x[:, 0])
         ax = axes[:, j]
         ax[0].plot(t, 1e3 * r, "k--", lw=1.2, label="reference r")
         ax[0].plot(t, 1e3 * x1, lw=1.0, label="position x1")
+        if stroke is not None and tr.pressures is not None:
+            for sgn in (1, -1):
+                ax[0].axhline(sgn * 1e3 * stroke, color="0.4", lw=0.8, ls=":", label="end stops" if sgn > 0 else None)
         ax[0].set_ylabel("position [mm]")
         ax[0].legend(loc="upper right", fontsize=8)
         ax[0].set_title(label, fontsize=10)
@@ -33,7 +39,16 @@ def tracking_figure(path, runs, title: str) -> None:
         ax[1].set_ylabel("error x1 − r [mm]")
         ax[2].plot(t, 1e3 * np.asarray(tr.u), lw=0.3, color="tab:green")
         ax[2].set_ylabel("current u [mA]")
-        ax[2].set_xlabel("time [s]")
+        if tr.pressures is not None:
+            pr = np.asarray(tr.pressures)
+            ax[3].plot(t, 1e-6 * pr[:, 0], lw=0.8, label="P1")
+            ax[3].plot(t, 1e-6 * pr[:, 1], lw=0.8, label="P2")
+            if supply is not None:
+                ax[3].axhline(1e-6 * supply, color="k", lw=0.8, ls="--", label="supply Ps")
+            ax[3].axhline(0.0, color="0.4", lw=0.8, ls=":")
+            ax[3].set_ylabel("chamber pressure [MPa]")
+            ax[3].legend(loc="upper right", fontsize=8)
+        ax[-1].set_xlabel("time [s]")
         for a in ax:
             a.grid(alpha=0.3)
     fig.suptitle(title)

@@ -43,7 +43,8 @@ __all__ = ["GainSource", "resolve_gains", "SweepSettings", "run_sweep", "chunk_s
            "summarise", "failed", "rank_correlation", "BUILTIN_GAINS", "SAMPLE_METRICS", "SENS_GAINS"]
 
 BUILTIN_GAINS = {"paper": eh.paper_placed_gains, "paper-table": eh.paper_table_gains}
-SAMPLE_METRICS = ("rms_mm", "max_err_mm", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms_mA", "u_tv_per_s")
+SAMPLE_METRICS = ("rms_mm", "max_err_mm", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms_mA", "u_tv_per_s",
+                  "max_abs_x1_mm", "min_chamber_pressure_MPa", "max_chamber_pressure_MPa")
 SENS_GAINS = ("k0", "k1", "k2", "k3", "k4")
 
 
@@ -131,6 +132,10 @@ def per_sample(m: dict, n_seg: int, T: float) -> dict:
         "max_x3_over_Ps": r("max_x3_over_Ps").max(1),
         "u_rms_mA": 1e3 * np.sqrt((r("u_rms") ** 2).mean(1)),
         "u_tv_per_s": r("u_tv").sum(1) / (n_seg * T),
+        "max_abs_x1_mm": 1e3 * r("max_abs_x1").max(1),
+        # the paper plant has no chamber pressures: NaN (an empty cell in samples.csv)
+        "min_chamber_pressure_MPa": 1e-6 * r("min_chamber_pressure").min(1),
+        "max_chamber_pressure_MPa": 1e-6 * r("max_chamber_pressure").max(1),
     }
 
 
@@ -153,8 +158,12 @@ class _Runner:
 
     def _sim(self, g, sc):
         m = eh.simulate_batch(g, sc, self.cfg).metrics
-        return dist.to_host({k: getattr(m, k) for k in ("mse", "max_error", "diverged", "frac_u_limit",
-                                                         "max_x3_over_Ps", "u_rms", "u_tv")})
+        out = dist.to_host({k: getattr(m, k) for k in ("mse", "max_error", "diverged", "frac_u_limit",
+                                                        "max_x3_over_Ps", "u_rms", "u_tv", "max_abs_x1")
+                            + (("min_chamber_pressure", "max_chamber_pressure") if self.cfg.plant == "physical" else ())})
+        for k in ("min_chamber_pressure", "max_chamber_pressure"):
+            out.setdefault(k, np.full(np.shape(out["mse"]), np.nan))
+        return out
 
     def scenarios(self, idx):
         return eh.shard_batch(chunk_scenarios(self.draws, idx, self.chen0, self.s.seed), self.mesh)
@@ -245,6 +254,12 @@ def _stats(v: np.ndarray) -> dict | None:
             "p99": float(np.percentile(v, 99)), "worst": float(v.max())}
 
 
+def _extreme(v: np.ndarray, f) -> float | None:
+    """f (min or max) of the finite values, None if there are none (the paper plant's pressures)."""
+    v = v[np.isfinite(v)]
+    return float(f(v)) if v.size else None
+
+
 def _params_of(draws: dict, i: int, names) -> dict:
     return {k: float(draws[k][i]) for k in names}
 
@@ -284,6 +299,9 @@ def summarise(spec, sources, draws, results: dict, n: int, worst: int = 5) -> di
             "rms_mm": _stats(rms[ok]), "max_err_mm": _stats(r["max_err_mm"][ok]),
             "frac_u_limit_mean": float(r["frac_u_limit"][ok].mean()) if ok.any() else None,
             "max_x3_over_Ps_worst": float(r["max_x3_over_Ps"][ok].max()) if ok.any() else None,
+            "max_abs_x1_mm": _stats(r["max_abs_x1_mm"][ok]),
+            "min_chamber_pressure_MPa": _extreme(r["min_chamber_pressure_MPa"][ok], np.min),
+            "max_chamber_pressure_MPa": _extreme(r["max_chamber_pressure_MPa"][ok], np.max),
             "diverged_samples": [{"sample": int(i), **_params_of(draws, i, names)} for i in np.flatnonzero(div)[:50]],
             "worst_cases": [{"sample": int(i), "rms_mm": float(rms[i]), **_params_of(draws, i, names)} for i in order],
             "rms_rank_correlation": {p: rank_correlation(draws[p][:n][ok], rms[ok]) for p in names},
@@ -325,8 +343,8 @@ def _csv(spec, sources, draws, results, n) -> str:
         fail = failed(spec, results, j)
         for i in range(n):
             div = bool(r["diverged"][i])
-            mets = ["" if div and k != "diverged" else int(div) if k == "diverged" else f"{r[k][i]:.6g}"
-                    for k in SAMPLE_METRICS]
+            mets = ["" if (div or not np.isfinite(r[k][i])) and k != "diverged" else int(div) if k == "diverged"
+                    else f"{r[k][i]:.6g}" for k in SAMPLE_METRICS]
             w.writerow([i, src.label, *(f"{draws[p][i]:.6g}" for p in names), *mets, int(fail[i]),
                         *("" if not np.isfinite(v) else f"{v:.4g}" for v in el[i])])
     return buf.getvalue()
@@ -339,13 +357,19 @@ def _markdown(summary: dict) -> str:
              f"{summary['segment_length_s']:g} s ({summary['method']})", "",
              f"Digital controller: {summary['digital']['rate_hz']:g} Hz, delay {summary['digital']['delay']} sample(s), "
              f"u_max {summary['digital']['u_max']} A, dt {summary['digital']['dt']:g} s, friction "
-             f"{summary['digital']['friction']}.  Failure: diverged or RMS > {summary['failure_rms_mm']:g} mm.", "",
-             "| gains | mean RMS [mm] | p50 | p95 | p99 | worst | failure rate | diverged |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"{summary['digital']['friction']}, {summary['digital'].get('plant', 'paper')} plant.  Failure: diverged "
+             f"or RMS > {summary['failure_rms_mm']:g} mm.", "",
+             "| gains | mean RMS [mm] | p50 | p95 | p99 | worst | failure rate | diverged | worst max abs(x1) [mm] | "
+             "worst max abs(x3)/Ps | chamber pressures [MPa] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, s in t.items():
         r = s["rms_mm"] or dict.fromkeys(("mean", "p50", "p95", "p99", "worst"))
+        x1 = (s.get("max_abs_x1_mm") or {}).get("worst")
+        lo, hi = s.get("min_chamber_pressure_MPa"), s.get("max_chamber_pressure_MPa")
+        pr = "–" if lo is None else f"{lo:.4g} .. {hi:.4g}"
         lines.append(f"| {label} | {fmt(r['mean'])} | {fmt(r['p50'])} | {fmt(r['p95'])} | {fmt(r['p99'])} | "
-                     f"{fmt(r['worst'])} | {100 * s['failure_rate']:.1f} % | {s['n_diverged']} |")
+                     f"{fmt(r['worst'])} | {100 * s['failure_rate']:.1f} % | {s['n_diverged']} | {fmt(x1)} | "
+                     f"{fmt(s['max_x3_over_Ps_worst'])} | {pr} |")
     for k, c in summary["comparison"].items():
         if c["fraction_better"] is not None:
             lines.append(f"\n{k}: better on {100 * c['fraction_better']:.1f} % of {c['n_both_finite']} paired samples, "

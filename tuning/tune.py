@@ -83,6 +83,7 @@ class TuneSettings:
     heldout_T: float = 1.0
     val_segments: int = 2
     delay: int = 0
+    plant: str = "paper"
     weights: Weights = Weights()
 
     def __post_init__(self):
@@ -110,14 +111,16 @@ class TuneSettings:
             raise ValueError(f"--estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if self.segment_length <= 0 or self.heldout_T <= 0:
             raise ValueError("segment lengths must be > 0")
+        if self.plant not in eh.PLANTS:
+            raise ValueError(f"--plant must be one of {tuple(eh.PLANTS)}, got {self.plant!r}")
         if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
             raise ValueError(f"--delay must be an integer >= 0 (controller samples), got {self.delay!r}")
 
 
-def validation_config(T: float = 1.0, delay: int = 0) -> eh.SimConfig:
-    """The held-out setting: 10 kHz ZOH over 1e-5 s RK4 steps, hard friction, ±10 mA, and a
-    computation delay of ``delay`` controller samples."""
-    return eh.SimConfig(T=T, dt=1e-5, control_every=10, friction="hard", u_max=0.01, delay=delay)
+def validation_config(T: float = 1.0, delay: int = 0, plant: str = "paper") -> eh.SimConfig:
+    """The held-out setting: 10 kHz ZOH over 1e-5 s RK4 steps, hard friction, ±10 mA, a
+    computation delay of ``delay`` controller samples, on the ``plant`` model."""
+    return eh.SimConfig(T=T, dt=1e-5, control_every=10, friction="hard", u_max=0.01, delay=delay, plant=plant)
 
 
 def heldout_M(lo: float, hi: float, n: int, seed: int, avoid) -> np.ndarray:
@@ -203,7 +206,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     train_cfg = eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction=s.train_friction, u_max=s.u_max,
                              checkpoint=s.grad_mode == "rev" or s.method == "lbfgs", delay=s.delay)
     eval_cfg = dataclasses.replace(train_cfg, checkpoint=False)  # training setting, no gradient
-    hard_cfg = dataclasses.replace(validation_config(s.heldout_T, s.delay), u_max=s.u_max)
+    hard_cfg = dataclasses.replace(validation_config(s.heldout_T, s.delay, s.plant), u_max=s.u_max)
     log_f = open(out / "tune_log.jsonl", "w")
     history_all = []
 
@@ -312,10 +315,12 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     provenance = {
         "plant": dataclasses.asdict(plant), "friction": dataclasses.asdict(friction), "chen": dataclasses.asdict(chen),
         "train": {"dt": s.dt, "control_rate_hz": s.control_rate, "delay_samples": s.delay, "friction": s.train_friction,
+                  "plant": "paper",
                   "law": "per row (switch, phi)", "segment_length_s": s.segment_length, "segments": s.segments,
                   "seed": s.seed},
         "heldout": {"dt": hard_cfg.dt, "control_rate_hz": 1.0 / (hard_cfg.dt * hard_cfg.control_every),
-                    "delay_samples": s.delay, "friction": "hard", "law": "per row (switch, phi)", "T_s": s.heldout_T,
+                    "delay_samples": s.delay, "friction": "hard", "plant": s.plant, "law": "per row (switch, phi)",
+                    "T_s": s.heldout_T,
                     "segments": s.heldout_segments, "seed": s.seed},
         "u_max": s.u_max,
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()
@@ -330,14 +335,15 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     atomic_write_text(out / "gains.json", text)
     atomic_write_text(out / "gains.csv", to_csv(table))
     atomic_write_json(out / "validation.json", validation)
-    atomic_write_text(out / "validation.md", _validation_md(validation, s.delay))
+    atomic_write_text(out / "validation.md", _validation_md(validation, s.delay, s.plant))
     _figures(out, history_all, validation, runs, hard_cfg)
     return {"table": table, "validation": validation, "wall_s": time.perf_counter() - t_start}
 
 
-def _validation_md(validation, delay: int = 0) -> str:
+def _validation_md(validation, delay: int = 0, plant: str = "paper") -> str:
     lines = ["# Held-out validation", "",
-             "Each row with its own law (sign, or tanh with its φ), hard friction, 10 kHz ZOH over 1e-5 s RK4 steps, "
+             f"On the {plant} plant{' (two chambers, reverse flow, cavitation, end stops)' if plant == 'physical' else ''}; "
+             "each row with its own law (sign, or tanh with its φ), hard friction, 10 kHz ZOH over 1e-5 s RK4 steps, "
              f"±10 mA, {f'a computation delay of {delay} controller sample(s)' if delay else 'no computation delay'}, "
              "1 s segments on x, y, z; held-out Chen starts and M values (none used in training). RMS error in mm; "
              "b is the chattering budget on the training mean of Σ|Δu|/s.", ""]

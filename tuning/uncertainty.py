@@ -4,7 +4,8 @@ A spec file (see ``configs/uncertainty.toml``)::
 
     [sampling]    method = "lhs" | "random"
     [reference]   segments = 3 (Chen segments per sample, axes x, y, z in turn), length = 1.0 [s]
-    [digital]     rate_hz, delay (controller samples), u_max [A] (or false), dt [s], friction
+    [digital]     rate_hz, delay (controller samples), u_max [A] (or false), dt [s], friction,
+                  plant ("paper" or "physical": the plant model the samples run on)
     [failure]     rms_mm: a sample fails if it diverges or its RMS error exceeds this
     [plant]       m, ks, bd, alpha, beta, gamma, Ps, an, bn, cn, M
     [friction]    Fc, Fs, vs
@@ -58,7 +59,7 @@ _DOMAIN = {**{f"plant.{k}": (0.0, True) for k in ("m", "alpha", "gamma", "Ps", "
 _SECTIONS = {
     "sampling": ("method",),
     "reference": ("segments", "length"),
-    "digital": ("rate_hz", "delay", "u_max", "dt", "friction"),
+    "digital": ("rate_hz", "delay", "u_max", "dt", "friction", "plant"),
     "failure": ("rms_mm",),
     **{k: tuple(v) for k, v in _NOMINAL.items()},
 }
@@ -107,10 +108,11 @@ class Digital:
     u_max: float | None = 0.01
     dt: float = 1e-5
     friction: str = "hard"
+    plant: str = "paper"
 
     def sim_config(self, T: float) -> eh.SimConfig:
         return eh.SimConfig(T=T, dt=self.dt, control_every=eh.SimConfig.control_every_for(self.rate_hz, self.dt),
-                            friction=self.friction, u_max=self.u_max, delay=self.delay)
+                            friction=self.friction, u_max=self.u_max, delay=self.delay, plant=self.plant)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,8 +251,11 @@ def spec_from_dict(d: dict) -> UncertaintySpec:
     friction = dig.pop("friction", base.friction)
     if friction not in eh.FRICTION_MODES:
         raise ValueError(f"[digital] friction must be one of {eh.FRICTION_MODES}, got {friction!r}")
+    plant = dig.pop("plant", base.plant)
+    if plant not in eh.PLANTS:
+        raise ValueError(f"[digital] plant must be one of {tuple(eh.PLANTS)}, got {plant!r}")
     digital = Digital(rate_hz=_number("[digital] rate_hz", dig.get("rate_hz", base.rate_hz)), delay=delay, u_max=u_max,
-                      dt=_number("[digital] dt", dig.get("dt", base.dt)), friction=friction)
+                      dt=_number("[digital] dt", dig.get("dt", base.dt)), friction=friction, plant=plant)
     digital.sim_config(length)  # checks the rate, dt and length fit together
     rms_mm = _number("[failure] rms_mm", d.get("failure", {}).get("rms_mm", default.failure_rms_mm))
     if rms_mm <= 0:

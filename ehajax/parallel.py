@@ -27,8 +27,10 @@ def batch_mesh(devices=None) -> Mesh:
 
 
 def _batch_size(tree) -> int:
-    axes = jax.tree_util.tree_leaves(batch_in_axes(tree), is_leaf=lambda a: a is None)
-    sizes = {np.shape(leaf)[0] for leaf, ax in zip(jax.tree_util.tree_leaves(tree), axes) if ax == 0}
+    # walk the tree and its axes together (zipping two leaf lists misaligns where a field is None)
+    sizes = set()
+    jax.tree_util.tree_map(lambda leaf, ax: ax == 0 and sizes.add(np.shape(leaf)[0]), tree, batch_in_axes(tree),
+                           is_leaf=lambda a: a is None)
     if len(sizes) != 1:
         raise ValueError(f"expected one batch size on the batched leaves, got {sorted(sizes)}")
     return sizes.pop()

@@ -28,7 +28,8 @@ run: $(STAMP)
 	# gains.json#2 is the 0.5 A/s row: rows run from the loosest budget (inf = sign law, 2, 0.5, 0.1)
 	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --out results/sweep --fresh
 	# the same tables on the same samples, on the physical plant (two chambers, cavitation, end stops)
-	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --plant physical --out results/sweep_physical --fresh
+	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --plant physical \
+		--sensitivity-samples 0 --out results/sweep_physical --fresh
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -26,12 +26,14 @@ above supply or below tank.  At the centre with P1 + P2 = Ps the sum gives (4)�
 
 What bounds the pressures (not a clip on the state):
 
-* below, cavitation: the effective bulk modulus β(P) = βe·(1 − exp(−P/p_cav)) falls with the
+* below, cavitation: the effective bulk modulus β(P) = βe·P/√(P² + p_cav²) falls with the
   pressure as entrained air comes out of solution (an isothermal gas has a bulk modulus equal
   to its pressure; near 0 this mixture's is βe·P/p_cav, a free-air fraction of p_cav/βe), so an
   emptying chamber approaches 0 Pa and does not cross it; floored at ``cav_floor``·βe so that
   a cavitated chamber refills when flow returns (in float32 P would otherwise underflow to 0,
-  where β = 0 holds it);
+  where β = 0 holds it).  At the centre β is 0.47 % below βe.  (1 − exp(−P/p_cav)) has the
+  same two ends; the rational form costs one rsqrt instead of an expm1, measured 10-20 % of the
+  plant's step on the CPU;
 * above, a relief valve from each chamber to tank, Qr = K_r·max(P − Ps, 0): a sealed chamber
   squeezed by the load (valve closed) cannot climb far above supply.  A connected chamber above
   supply already flows back through the valve.  K_r is large (an ideal relief valve: 5.6 kPa of
@@ -45,7 +47,8 @@ End stops: a stiff spring-damper contact at ±``stroke`` on the piston (pushing 
 pulling) and at ±``spool_max`` on the spool.  With ``friction = "smooth"`` (the tuning setting)
 the contacts and the valve's spool-sign split are smoothed too (softplus over ``smooth_x`` of
 travel), so the field is differentiable where the paper plant is.  The orifice's √|Δp| is
-regularised below ``dp_lam`` (a laminar transition), so its derivative stays finite at Δp = 0.
+regularised below ``dp_lam`` (a laminar transition), Δp/√(|Δp| + dp_lam), so its derivative
+stays finite at Δp = 0 (0.1 % below √|Δp| at the centre's Ps/2).
 """
 
 from __future__ import annotations
@@ -129,7 +132,7 @@ def centre_state(p: PlantParams, h: HydraulicParams, x1=0.0, x2=0.0):
 
 def _sroot(dp, dp_lam):
     """sgn(Δp)·√|Δp| [√Pa], turning into Δp/√dp_lam below |Δp| ≈ dp_lam (finite slope at 0)."""
-    return dp * jax.lax.rsqrt(jnp.sqrt(dp * dp + dp_lam * dp_lam))
+    return dp * jax.lax.rsqrt(jnp.abs(dp) + dp_lam)
 
 
 def _pos_part(x, w, smooth: bool):
@@ -139,16 +142,20 @@ def _pos_part(x, w, smooth: bool):
 
 def _contact(x, v, limit, k, c, w, smooth: bool):
     """Force of a two-sided stop at ±limit on a coordinate x with rate v (pushing only)."""
+    if not smooth:
+        pen = x - jnp.clip(x, -limit, limit)  # signed penetration
+        f = -k * pen - c * v * (pen != 0)
+        return jnp.where(pen > 0, jnp.minimum(f, 0.0), jnp.maximum(f, 0.0))
     over = _pos_part(x - limit, w, smooth)  # beyond +limit
     under = _pos_part(-x - limit, w, smooth)  # beyond −limit
-    push_back = -k * over - c * v * jnp.tanh(over / w) if smooth else -k * over - c * v * (over > 0)
-    push_fwd = k * under - c * v * jnp.tanh(under / w) if smooth else k * under - c * v * (under > 0)
+    push_back = -k * over - c * v * jnp.tanh(over / w)
+    push_fwd = k * under - c * v * jnp.tanh(under / w)
     return jnp.minimum(push_back, 0.0) + jnp.maximum(push_fwd, 0.0)
 
 
 def _bulk(P, beta_e, h: HydraulicParams):
-    """β(P) [Pa]: βe·(1 − exp(−P/p_cav)), at least cav_floor·βe."""
-    return beta_e * jnp.maximum(-jnp.expm1(-P / h.p_cav), h.cav_floor)
+    """β(P) [Pa]: βe·P/√(P² + p_cav²), at least cav_floor·βe."""
+    return beta_e * jnp.maximum(P * jax.lax.rsqrt(P * P + h.p_cav * h.p_cav), h.cav_floor)
 
 
 def physical_rates(x1, x2, P1, P2, x4, x5, u, p: PlantParams, h: HydraulicParams, fr: FrictionParams,
@@ -166,10 +173,15 @@ def physical_rates(x1, x2, P1, P2, x4, x5, u, p: PlantParams, h: HydraulicParams
     f_app = -p.ks * x1 - p.bd * x2 + p.area * (P1 - P2) - (p.M if M is None else M) + f_stop
     dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / p.m
     # valve: x4 > 0 opens supply → 1 and 2 → tank; x4 < 0 supply → 2 and 1 → tank
-    xp, xn = _pos_part(x4, w, smooth), _pos_part(-x4, w, smooth)
     kq, lam = d["kq"], h.dp_lam
-    Q1 = kq * (xp * _sroot(p.Ps - P1, lam) - xn * _sroot(P1 - h.Pt, lam))
-    Q2 = kq * (xn * _sroot(p.Ps - P2, lam) - xp * _sroot(P2 - h.Pt, lam))
+    if smooth:  # both sides, blended over smooth_x of spool travel
+        xp, xn = _pos_part(x4, w, smooth), _pos_part(-x4, w, smooth)
+        Q1 = kq * (xp * _sroot(p.Ps - P1, lam) - xn * _sroot(P1 - h.Pt, lam))
+        Q2 = kq * (xn * _sroot(p.Ps - P2, lam) - xp * _sroot(P2 - h.Pt, lam))
+    else:  # the open port of each chamber only (two roots, not four)
+        pos = x4 >= 0
+        Q1 = kq * x4 * _sroot(jnp.where(pos, p.Ps - P1, P1 - h.Pt), lam)
+        Q2 = -kq * x4 * _sroot(jnp.where(pos, P2 - h.Pt, p.Ps - P2), lam)
     leak = d["Ctm"] * (P1 - P2)
     V1, V2 = chamber_volumes(x1, p, h)
     r1, r2 = (h.relief * jnp.maximum(P - p.Ps, 0.0) if relief else 0.0 for P in (P1, P2))

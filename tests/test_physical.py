@@ -39,14 +39,19 @@ def test_linearisation_at_the_centre_is_the_paper_plant(side):
     scale = np.maximum(np.abs(J_paper), 1e-12)
     assert np.all(np.abs(J_phys - J_paper) <= 0.01 * scale + 1e-9 * np.abs(J_paper).max(axis=1, keepdims=True))
     assert B_phys == pytest.approx(B_paper, rel=1e-12)
-    # the entries that carry the hydraulics: −α, −β and γ·√Ps
-    assert J_phys[2, 1] == pytest.approx(-P.alpha, rel=1e-3)
-    assert J_phys[2, 2] == pytest.approx(-P.beta, rel=1e-3)
+    # the entries that carry the hydraulics: −α, −β and γ·√Ps (β(Ps/2) is 0.47 % below βe)
+    assert J_phys[2, 1] == pytest.approx(-P.alpha, rel=1e-2)
+    assert J_phys[2, 2] == pytest.approx(-P.beta, rel=1e-2)
     assert J_phys[2, 3] == pytest.approx(P.gamma * np.sqrt(P.Ps), rel=1e-2)
 
 
 def _sroot(dp, lam):
-    return dp / (dp * dp + lam * lam) ** 0.25
+    return dp / (abs(dp) + lam) ** 0.5
+
+
+def _beta(p):
+    """The module's β(P) with βe = 1 GPa: βe·P/√(P² + p_cav²), floored."""
+    return 1e9 * max(p / np.sqrt(p * p + H.p_cav**2), H.cav_floor)
 
 
 def test_each_chamber_conserves_mass():
@@ -58,7 +63,6 @@ def test_each_chamber_conserves_mass():
         P1, P2 = rng.uniform(0.05, 1.2, 2) * P.Ps  # some above supply: reverse flow and relief
         x4 = rng.uniform(-0.01, 0.01)
         f = np.asarray(physical_field(jnp.array([x1, x2, P1, P2, x4, 0.0]), 0.0, P, H, FR, "hard"))
-        beta = lambda p: 1e9 * max(-np.expm1(-p / H.p_cav), H.cav_floor)  # noqa: E731  (βe = 1 GPa)
         V1, V2 = d["V0"] + P.area * x1, d["V0"] - P.area * x1
         sup, tank = (lambda p: d["kq"] * abs(x4) * _sroot(P.Ps - p, H.dp_lam)), (lambda p: d["kq"] * abs(x4) * _sroot(p - H.Pt, H.dp_lam))
         q1 = sup(P1) if x4 > 0 else -tank(P1)  # into chamber 1
@@ -67,7 +71,7 @@ def test_each_chamber_conserves_mass():
         relief = lambda p: H.relief * max(p - P.Ps, 0.0)  # noqa: E731
         for V, Pi, dP, dV, net in ((V1, P1, f[2], P.area * x2, q1 - leak - relief(P1)),
                                    (V2, P2, f[3], -P.area * x2, q2 + leak - relief(P2))):
-            assert V / beta(Pi) * dP + dV == pytest.approx(net, rel=1e-9, abs=1e-12 * max(1.0, abs(net)))
+            assert V / _beta(Pi) * dP + dV == pytest.approx(net, rel=1e-9, abs=1e-12 * max(1.0, abs(net)))
 
 
 def test_reverse_flow_above_supply():
@@ -83,7 +87,7 @@ def test_relief_step_is_exact_and_only_above_supply():
     P1, P2 = relieve(x1, 1.01 * P.Ps, 0.7 * P.Ps, P, H, dt)
     assert float(P2) == 0.7 * P.Ps
     V1 = chamber_volumes(x1, P, H)[0]
-    a = 1e9 * H.relief / float(V1)  # β(P) = βe = 1 GPa up here
+    a = _beta(1.01 * P.Ps) * H.relief / float(V1)
     assert float(P1) - P.Ps == pytest.approx(0.01 * P.Ps * np.exp(-a * dt), rel=1e-6)
 
 
@@ -102,7 +106,7 @@ def test_alpha_sets_the_bulk_modulus_not_the_volumes():
     assert float(derived(stiff, H)["V0"]) == float(derived(P, H)["V0"])
     f = lambda v: physical_field(_embed(jnp.array([0.0, v, 0.0, 0.0, 0.0]), stiff), 0.0, stiff, H, FR, "off")  # noqa: E731
     d = jax.jacfwd(f)(0.0)
-    assert float(d[2] - d[3]) == pytest.approx(-stiff.alpha, rel=1e-3)
+    assert float(d[2] - d[3]) == pytest.approx(-stiff.alpha, rel=1e-2)
 
 
 CLOSED = eh.SimConfig(T=1.0, dt=1e-5, control_every=10, friction="hard", u_max=0.01, plant="physical",

@@ -11,7 +11,7 @@ import ehajax as eh
 from tuning.objective import Objective, Weights, aggregate_costs, scenario_set
 from tuning.optimize import Smoothing, cem, descend
 from tuning.space import Space
-from tuning.tune import TuneSettings, _conditions, heldout_M
+from tuning.tune import TuneSettings, _conditions, _row_method, heldout_M
 
 CFG = eh.SimConfig(T=0.02, dt=1e-5, control_every=10, friction="smooth", u_max=0.01, dtype="float64")
 
@@ -130,6 +130,12 @@ def test_cem_is_deterministic_for_a_seed_and_improves():
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
     assert ha[-1]["objective"] <= float(obj(th0, 1e3)) + 1e-9  # the start is in every population
+
+
+def test_auto_method_is_the_hybrid_on_the_sign_row_and_adam_on_tanh_rows():
+    assert TuneSettings().method == "auto"
+    assert _row_method("auto", "sign") == "hybrid" and _row_method("auto", "tanh") == "adam"
+    assert _row_method("adam", "sign") == "adam" and _row_method("cem", "tanh") == "cem"
 
 
 def test_heldout_is_disjoint_from_training():

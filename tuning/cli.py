@@ -115,9 +115,10 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="tune gains on training scenarios; validate with the hard sign on held-out ones",
                        description="Tune k0..k4 (or eigenvalues) over Chen segments x M; writes gains.json/csv, "
                                    "validation tables and figures to --out.")
-    t.add_argument("--method", choices=("adam", "sgd", "lbfgs", "cem", "cma", "hybrid"), default="adam",
-                   help="adam (default) or sgd: gradient descent with step acceptance; lbfgs (optax L-BFGS, zoom line "
-                        "search); cem (population); hybrid = cem then adam; cma is not implemented")
+    t.add_argument("--method", choices=("auto", "adam", "sgd", "lbfgs", "cem", "cma", "hybrid"), default="auto",
+                   help="auto (default): hybrid for the sign row, adam for the tanh rows; adam or sgd: gradient "
+                        "descent with step acceptance (the sign row on a tanh surrogate); lbfgs (optax L-BFGS, zoom "
+                        "line search); cem (population); hybrid = cem then adam; cma is not implemented")
     t.add_argument("--iters", type=int, default=80, help="iterations per row in total (CEM generations + descent "
                                                          "steps; hybrid: half each)")
     t.add_argument("--segments", type=int, default=8, help="training Chen segments (each on x, y, z)")

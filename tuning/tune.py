@@ -9,8 +9,9 @@ Per condition (one M range, or one bucket of ``--schedule``) and chattering budg
    blended over ``branch`` [m] of spool travel (a continuous law: ``ehajax.controller.b4_bar``)
    and the budget on the mean Σ|Δu|/s as a log barrier (``tuning.objective``); b = inf → the
    paper's sign law itself (hard branch);
-3. search: ``adam`` (the default: gradient descent with step acceptance, ``tuning.optimize.descend``),
-   ``sgd``, ``lbfgs``, ``cem`` (population) or ``hybrid`` (half CEM, then adam).  Every row starts at
+3. search: ``auto`` (the default: ``hybrid`` for the sign row, ``adam`` for the tanh rows), ``adam``
+   (gradient descent with step acceptance, ``tuning.optimize.descend``), ``sgd``, ``lbfgs``, ``cem``
+   (population) or ``hybrid`` (half CEM, then adam).  Every row starts at
    the paper's placed design with ``iters`` iterations; with ``continuation`` the rows run from the
    loosest budget to the tightest, each later one starting at the row before it with ``warm_iters``
    (its layer widened until the start meets the budget).  The gradient methods tune the sign row
@@ -46,14 +47,14 @@ from .table import dumps_json, row_from_gains, to_csv
 
 __all__ = ["TuneSettings", "tune", "validation_config", "heldout_M", "METHODS"]
 
-METHODS = ("adam", "sgd", "lbfgs", "cem", "cma", "hybrid")
+METHODS = ("auto", "adam", "sgd", "lbfgs", "cem", "cma", "hybrid")
 #: Default chattering budgets [A/s]; inf is the sign-law row.
 BUDGETS = (0.1, 0.5, 2.0, float("inf"))
 
 
 @dataclasses.dataclass(frozen=True)
 class TuneSettings:
-    method: str = "adam"
+    method: str = "auto"
     iters: int = 80
     segments: int = 8
     segment_length: float = 0.5
@@ -175,6 +176,11 @@ def _conditions(s: TuneSettings) -> list[dict]:
     return out
 
 
+def _row_method(method: str, law: str) -> str:
+    """The search of one row: ``auto`` is the hybrid for the sign law and adam for a tanh row."""
+    return ("hybrid" if law == "sign" else "adam") if method == "auto" else method
+
+
 def _law(budget: float) -> str:
     return "sign" if not np.isfinite(budget) else "tanh"
 
@@ -216,7 +222,6 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
 
     rows, validation, runs = [], [], []
     paper = eh.paper_placed_gains(plant)
-    descent = "adam" if s.method == "hybrid" else s.method
     for ci, cond in enumerate(_conditions(s)):
         lo, hi = cond["M"]
         train, train_info = scenario_set(s.segments, s.seed, "train", cond["train_M"], plant=plant,
@@ -244,7 +249,14 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             # Gradient-only from the paper design: 0.295 mm held-out in 47 s (40 steps) where the
             # smoothing descent on the sign law reached 0.689 mm.  Not after CEM (hybrid): from CEM's
             # sign-law θ the surrogate descent ended at 0.386 mm, the smoothing descent at 0.314 mm.
-            surrogate = law == "sign" and s.surrogate and s.method in ("adam", "sgd", "lbfgs")
+            #
+            # auto: the sign row by the hybrid, the tanh rows by adam.  Gradient-only, the sign row
+            # varied from 0.317 to 0.345 mm held-out (0.515 to 0.730 mm with the delay) between two
+            # runs that differed only in float32 rounding (a refactor changed XLA's fusion), where the
+            # tanh rows moved by under 1.5 %: the surrogate's path near the relay limit is fragile.
+            method = _row_method(s.method, law)
+            descent = "adam" if method == "hybrid" else method
+            surrogate = law == "sign" and s.surrogate and method in ("adam", "sgd", "lbfgs")
             d_law, d_branch = ("tanh", s.branch) if surrogate else (law, branch)
             space = Space(s.space, s.complex_pair, plant, tune_phi=law != "sign")
             d_space = Space(s.space, s.complex_pair, plant, tune_phi=d_law != "sign")
@@ -269,7 +281,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             t_row = time.perf_counter()
             warm = start is not None and s.continuation
             iters = s.warm_iters if warm else s.iters
-            n_cem = iters if s.method == "cem" else (iters // 2 if s.method == "hybrid" else 0)
+            n_cem = iters if method == "cem" else (iters // 2 if method == "hybrid" else 0)
             g_start = paper.replace(phi=s.phi0) if not warm else start
             if g_start.switch == "sign":  # φ is unused by the sign law: start the layer at phi0
                 g_start = g_start.replace(phi=s.phi0)
@@ -278,7 +290,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
                 # a warm start searches near the row before (CEM spread 0.3 instead of 1 in log space)
                 theta, _ = cem(obj, theta, None, n_cem, population=s.population, seed=s.seed + ci, log=tagged,
                                progress=progress, sigma0=0.3 if warm else 1.0)
-            if s.method != "cem":
+            if method != "cem":
                 if surrogate:  # append log(k4/φ) at φ = phi0 (θ[n − 1] is log k4 in both spaces)
                     theta = np.append(theta, theta[n_law - 1] - np.log(s.phi0))
                 theta, _ = descend(d_obj, theta, iters - n_cem, method=descent, lr=s.lr, estimator=s.estimator,

@@ -90,3 +90,9 @@ def test_reproduce_writes_figures_and_table(tmp_path):
         assert (tmp_path / f).stat().st_size > 0
     rows = json.loads((tmp_path / "metrics.json").read_text())["rows"]
     assert {(r["design"], r["axis"]) for r in rows} == {(d, a) for d in ("placed", "table") for a in "xyz"}
+    assert (tmp_path / "metrics.md").read_text().startswith("Plant (27)")
+
+
+def test_reproduce_on_the_physical_plant_says_so(tmp_path):
+    assert main(["reproduce", "--out", str(tmp_path), "--T", "0.02", "--plant", "physical"]) == 0
+    assert (tmp_path / "metrics.md").read_text().startswith("Physical plant")

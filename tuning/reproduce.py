@@ -41,7 +41,7 @@ def reproduce(config: dict, out: Path) -> list[dict]:
     for axis, fig_name in FIGS.items():
         runs = []
         sc = eh.Scenario(chen0=jnp.asarray(setup.chen_start), axis=eh.AXES[axis], plant=setup.plant,
-                         friction=setup.friction, chen=setup.chen)
+                         friction=setup.friction, chen=setup.chen, hydraulics=setup.hydraulics)
         for name, (label, make) in DESIGNS.items():
             g = make(setup.plant)
             res = eh.simulate(g, sc, sim)
@@ -58,7 +58,8 @@ def reproduce(config: dict, out: Path) -> list[dict]:
             print(f"{axis}  {name:6s}  rms {rows[-1]['rms_error_mm']:8.3f} mm  max {rows[-1]['max_error_mm']:8.3f} mm"
                   f"  eigs {rows[-1]['eigenvalues']}")
         tracking_figure(out / fig_name, runs,
-                        f"{axis} tracking, M = {float(setup.plant.M):g} N, friction {sim.friction}, T = {sim.T:g} s")
+                        f"{axis} tracking, M = {float(setup.plant.M):g} N, friction {sim.friction}, T = {sim.T:g} s",
+                        supply=float(setup.plant.Ps), stroke=float(setup.hydraulics.stroke))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS)
     w.writeheader()
@@ -68,7 +69,8 @@ def reproduce(config: dict, out: Path) -> list[dict]:
           "|---|---|---|---|---|---|---|---|"]
     md += [f"| {r['design']} | {r['axis']} | {r['rms_error_mm']:.3f} | {r['max_error_mm']:.3f} | {r['u_rms_mA']:.3f} "
            f"| {r['u_tv_A']:.2f} | {r['max_x3_over_Ps']:.3f} | {r['eigenvalues']} |" for r in rows]
-    settings = (f"Plant (27), M = {float(setup.plant.M):g} N, friction {sim.friction}, T = {sim.T:g} s, dt = {sim.dt:g} s, "
+    plant = "Plant (27)" if sim.plant == "paper" else "Physical plant (two chambers, cavitation, end stops)"
+    settings = (f"{plant}, M = {float(setup.plant.M):g} N, friction {sim.friction}, T = {sim.T:g} s, dt = {sim.dt:g} s, "
                 f"controller every {sim.control_every} step(s), chen start {setup.chen_start}, {sim.dtype}. "
                 "Regenerate: `eha reproduce`.")
     atomic_write_text(out / "metrics.md", settings + "\n\n" + "\n".join(md) + "\n")

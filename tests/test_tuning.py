@@ -287,6 +287,16 @@ def test_out_of_range_row_exits_2(tiny_table, capsys):
     assert "out of range" in capsys.readouterr().err
 
 
+def test_a_bad_value_in_a_gain_table_names_the_file_row_and_key(tiny_table, tmp_path, capsys):
+    d = json.loads((tiny_table / "gains.json").read_text())
+    d["rows"][1]["k0"] = "x"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(d))
+    assert main(["simulate", "--gains", str(bad), "--row", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.json: row 1: k0 must be a number, got 'x'" in err and len(err.strip().splitlines()) == 1
+
+
 class _Bowl:
     """A quadratic stand-in objective: adam's bookkeeping without a simulation."""
 

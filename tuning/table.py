@@ -42,11 +42,22 @@ def row_from_gains(g: eh.Gains, condition: dict, metrics: dict, plant=eh.PlantPa
             "metrics": metrics, **extra}
 
 
-def gains_from_row(row: dict, switch: str | None = None) -> eh.Gains:
-    """:class:`ehajax.Gains` of a table row (``switch`` overrides the row's law)."""
+def _number(row: dict, key: str, default=None) -> float:
+    v = row.get(key, default) if default is not None else row[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+        raise ValueError(f"{key} must be a number, got {v!r}")
     try:
-        return eh.Gains(**{k: float(row[k]) for k in GAIN_KEYS}, switch=switch or row["switch"],
-                        branch=float(row.get("branch", 0.0)))
+        return float(v)
+    except ValueError:
+        raise ValueError(f"{key} must be a number, got {v!r}") from None
+
+
+def gains_from_row(row: dict, switch: str | None = None) -> eh.Gains:
+    """:class:`ehajax.Gains` of a table row (``switch`` overrides the row's law); a bad or
+    missing value raises ``ValueError`` naming its key."""
+    try:
+        return eh.Gains(**{k: _number(row, k) for k in GAIN_KEYS}, switch=switch or row["switch"],
+                        branch=_number(row, "branch", 0.0))
     except KeyError as e:
         raise ValueError(f"gain table row lacks {e.args[0]!r}") from None
 
@@ -62,8 +73,11 @@ def load(path) -> dict:
         raise ValueError(f"{path}: not a gain table (schema must be {SCHEMA!r})")
     if not isinstance(d.get("rows"), list) or not d["rows"]:
         raise ValueError(f"{path}: no rows")
-    for r in d["rows"]:
-        gains_from_row(r)  # validates
+    for i, r in enumerate(d["rows"]):
+        try:
+            gains_from_row(r)  # validates
+        except ValueError as e:
+            raise ValueError(f"{path}: row {i}: {e}") from None
     return d
 
 

@@ -210,30 +210,33 @@ def test_tune_writes_table_validation_and_figures(tiny_table):
         assert (tiny_table / f).stat().st_size > 100
 
 
-def test_tune_with_a_computation_delay_trains_and_validates_with_it(tiny_table, tmp_path):
+def _paper_rms(table) -> float:
+    """The paper design's held-out mean RMS in a tune output folder."""
+    return json.loads((table / "validation.json").read_text())[0]["results"]["paper placed (sign)"]["rms_mean"]
+
+
+def _cem_sign_row(out, *extra) -> tuple:
+    """A tiny CEM tune of the sign row alone (two M buckets) into ``out`` with ``extra`` flags:
+    (its provenance, the paper design's held-out mean RMS)."""
     rc = main(["tune", "--method", "cem", "--iters", "2", "--segments", "1", "--segment-length", "0.02",
-               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--delay", "1",
-               "--chattering-budgets", "inf", "--out", str(tmp_path), "--quiet"])
+               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600",
+               "--chattering-budgets", "inf", "--out", str(out), "--quiet", *extra])
     assert rc == 0
-    prov = load(tmp_path / "gains.json")["provenance"]
+    return load(out / "gains.json")["provenance"], _paper_rms(out)
+
+
+def test_tune_with_a_computation_delay_trains_and_validates_with_it(tiny_table, tmp_path):
+    prov, paper = _cem_sign_row(tmp_path, "--delay", "1")
     assert prov["train"]["delay_samples"] == 1 and prov["heldout"]["delay_samples"] == 1
     assert "a computation delay of 1 controller sample" in (tmp_path / "validation.md").read_text()
-    paper = [json.loads((d / "validation.json").read_text())[0]["results"]["paper placed (sign)"]["rms_mean"]
-             for d in (tiny_table, tmp_path)]
-    assert paper[1] != paper[0]  # the same held-out cases, run with the delay
+    assert paper != _paper_rms(tiny_table)  # the same held-out cases, run with the delay
 
 
 def test_tune_validates_on_the_physical_plant_when_asked(tiny_table, tmp_path):
-    rc = main(["tune", "--method", "cem", "--iters", "1", "--segments", "1", "--segment-length", "0.02",
-               "--population", "4", "--heldout-segments", "1", "--schedule", "M=0,600", "--plant", "physical",
-               "--chattering-budgets", "inf", "--out", str(tmp_path), "--quiet"])
-    assert rc == 0
-    prov = load(tmp_path / "gains.json")["provenance"]
+    prov, paper = _cem_sign_row(tmp_path, "--plant", "physical")
     assert prov["heldout"]["plant"] == "physical" and prov["train"]["plant"] == "paper"
     assert "On the physical plant" in (tmp_path / "validation.md").read_text()
-    paper = [json.loads((d / "validation.json").read_text())[0]["results"]["paper placed (sign)"]["rms_mean"]
-             for d in (tiny_table, tmp_path)]
-    assert paper[1] != paper[0]  # the same held-out cases, another plant
+    assert paper != _paper_rms(tiny_table)  # the same held-out cases, another plant
 
 
 def test_gains_json_round_trips(tiny_table):

@@ -196,7 +196,7 @@ def physical_rates(x1, x2, P1, P2, x4, x5, u, p: PlantParams, h: HydraulicParams
 def chamber_volumes(x1, p: PlantParams, h: HydraulicParams):
     """(V1, V2) [m³] = V0 ± Λa·x1.  They stay positive while |x1| < V0/Λa (0.13 m by default,
     past the stops); the floor at 1e-3·V0 only keeps a diverged run finite."""
-    v0 = derived(p, h)["V0"]
+    v0 = 0.5 * h.Vt  # not derived(): the volumes are geometry, and this runs at every RK4 stage
     return jnp.maximum(v0 + p.area * x1, 1e-3 * v0), jnp.maximum(v0 - p.area * x1, 1e-3 * v0)
 
 

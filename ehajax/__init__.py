@@ -6,7 +6,16 @@ Data path: parameters → reference → plant (the paper's (27), or the physical
 """
 
 
-from .config import PRECISIONS, Setup, check_tables, config_from_dict, load_config, read_toml
+from .config import (
+    PRECISIONS,
+    Setup,
+    builtin_configs,
+    check_tables,
+    config_from_dict,
+    find_config,
+    load_config,
+    read_toml,
+)
 from .controller import b4_bar, block_states, control, d3_bar, f3_bar, switch
 from .diagnostics import SMOOTH_GROWTH, tangent_growth
 from .disturbance import Disturbance
@@ -27,8 +36,11 @@ from .loop import (
     Scenario,
     SimConfig,
     Trajectory,
+    advance,
     batch_in_axes,
     closed_loop_field,
+    initial_state,
+    measure,
     rollout,
     simulate,
     simulate_batch,
@@ -41,6 +53,7 @@ from .physical import HydraulicParams, centre_state, chamber_volumes, physical_f
 from .sensor import MeasurementNoise
 from .plant import (
     FRICTION_MODES,
+    RADICAND_FLOOR,
     design_field,
     flow_root,
     friction_force,

@@ -11,12 +11,18 @@ A config file has up to six tables; every key is optional and defaults to the pa
                   # plant = "paper"|"physical"
 
 Unknown tables or keys raise ``ValueError`` naming them, so a typo never passes silently.
+
+Built-in files ship with the package (``ehajax/configs/``) and are found by name wherever the
+command runs: ``paper`` (this format, the paper's scenario) and ``uncertainty`` (the default
+uncertainty spec of ``eha sweep``, format in ``tuning/uncertainty.py``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import tomllib
+from pathlib import Path
 
 import numpy as np
 
@@ -26,7 +32,8 @@ from .params import FrictionParams, PlantParams
 from .physical import HydraulicParams, derived
 from .reference import AXES, PAPER_CHEN_START, ChenParams
 
-__all__ = ["Setup", "load_config", "config_from_dict", "check_tables", "read_toml", "PRECISIONS"]
+__all__ = ["Setup", "load_config", "config_from_dict", "check_tables", "read_toml", "find_config", "builtin_configs",
+           "PRECISIONS"]
 
 PRECISIONS = {"f32": "float32", "f64": "float64"}
 _PLANT = tuple(f.name for f in dataclasses.fields(PlantParams))
@@ -63,6 +70,14 @@ def _float(section, key, v):
     return float(v)
 
 
+def _build(section: str, make, *args, **kw):
+    """``make(*args, **kw)``, its ``ValueError`` prefixed with the table it came from."""
+    try:
+        return make(*args, **kw)
+    except ValueError as e:
+        raise ValueError(f"[{section}] {e}") from None
+
+
 def check_tables(d: dict, keys: dict, what: str = "config") -> None:
     """``ValueError`` naming any table of ``d`` not in ``keys`` or key not in ``keys[table]``."""
     for section, table in d.items():
@@ -80,9 +95,10 @@ def config_from_dict(d: dict) -> Setup:
     check_tables(d, _KEYS)
     get = lambda s: d.get(s, {})  # noqa: E731
 
-    plant = PlantParams(**{k: _float("plant", k, v) for k, v in get("plant").items()})
-    friction = FrictionParams(**{k: _float("friction", k, v) for k, v in get("friction").items()})
-    hydraulics = HydraulicParams(**{k: _float("hydraulics", k, v) for k, v in get("hydraulics").items()})
+    plant = _build("plant", PlantParams, **{k: _float("plant", k, v) for k, v in get("plant").items()})
+    friction = _build("friction", FrictionParams, **{k: _float("friction", k, v) for k, v in get("friction").items()})
+    hydraulics = _build("hydraulics", HydraulicParams,
+                        **{k: _float("hydraulics", k, v) for k, v in get("hydraulics").items()})
     ref = dict(get("reference"))
     axis_name = ref.pop("axis", "x")
     if axis_name not in AXES:
@@ -94,7 +110,7 @@ def config_from_dict(d: dict) -> Setup:
         raise ValueError(f"[reference] chen_start must be 3 numbers, got {start!r}") from None
     if len(start) != 3 or not np.all(np.isfinite(start)):
         raise ValueError(f"[reference] chen_start must be 3 finite numbers, got {start!r}")
-    chen = ChenParams(**{k: _float("reference", k, v) for k, v in ref.items()})
+    chen = _build("reference", ChenParams, **{k: _float("reference", k, v) for k, v in ref.items()})
 
     c = dict(get("controller"))
     extra = {k: _float("controller", k, c.pop(k)) for k in ("k3", "k4", "phi") if k in c}
@@ -111,10 +127,10 @@ def config_from_dict(d: dict) -> Setup:
             raise ValueError(f"[controller] eigs must be 3 numbers, got {eigs!r}") from None
         if np.all(eigs.imag == 0):
             eigs = eigs.real
-        gains = place(eigs, plant, switch=switch, **extra)
+        gains = _build("controller", place, eigs, plant, switch=switch, **extra)
     else:
         ks = {k: _float("controller", k, c.pop(k)) for k in ("k0", "k1", "k2") if k in c}
-        gains = Gains(switch=switch, **ks, **extra)
+        gains = _build("controller", Gains, switch=switch, **ks, **extra)
 
     s = dict(get("sim"))
     dt = _float("sim", "dt", s.pop("dt", 1e-5))
@@ -122,28 +138,55 @@ def config_from_dict(d: dict) -> Setup:
     if precision not in PRECISIONS:
         raise ValueError(f"[sim] precision must be f32 or f64, got {precision!r}")
     if "control_rate" in s:
-        s["control_every"] = SimConfig.control_every_for(_float("sim", "control_rate", s.pop("control_rate")), dt)
+        s["control_every"] = _build("sim", SimConfig.control_every_for,
+                                    _float("sim", "control_rate", s.pop("control_rate")), dt)
     if "u_max" in s:
         s["u_max"] = _float("sim", "u_max", s["u_max"])
     if "T" in s:
         s["T"] = _float("sim", "T", s["T"])
-    sim = SimConfig(dt=dt, dtype=PRECISIONS[precision], **s)
+    sim = _build("sim", SimConfig, dt=dt, dtype=PRECISIONS[precision], **s)
     if sim.plant == "physical":
-        derived(plant, hydraulics)  # the stroke must fit the chambers: say so now, not in a trace
+        _build("hydraulics", derived, plant, hydraulics)  # the stroke must fit the chambers: say so now
     return Setup(plant, friction, chen, gains, sim, AXES[axis_name], start, hydraulics)
 
 
+def builtin_configs() -> dict[str, Path]:
+    """The configs shipped with the package: name → path (``paper``, ``uncertainty``)."""
+    folder = importlib.resources.files("ehajax") / "configs"
+    return {Path(f.name).stem: Path(str(f)) for f in sorted(folder.iterdir(), key=lambda f: f.name)
+            if f.name.endswith(".toml")}
+
+
+def find_config(name_or_path, what: str = "config file") -> Path:
+    """A config's path: ``name_or_path`` itself if that file exists, else the built-in config of
+    that name (``"paper"``, ``"uncertainty.toml"``); ``ValueError`` naming both otherwise."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    builtin = builtin_configs()
+    stem = path.name[:-5] if path.name.endswith(".toml") else path.name
+    if path.parent == Path(".") and stem in builtin:
+        return builtin[stem]
+    raise ValueError(f"{what} not found: {name_or_path} (built in: {', '.join(builtin)})")
+
+
 def read_toml(path, what: str = "config file") -> dict:
-    """Parse a TOML file into nested tables (``ValueError`` with the file name on bad TOML)."""
+    """Parse a TOML file (a path, or the name of a built-in config) into nested tables
+    (``ValueError`` with the file name on bad TOML)."""
+    path = find_config(path, what)
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"{what} not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"invalid TOML in {path}: {e}") from None
 
 
 def load_config(path) -> dict:
-    """Parse a config TOML file into nested tables (``ValueError`` with the file name on bad TOML)."""
-    return read_toml(path)
+    """Parse a config TOML file into nested tables, and check it: ``ValueError`` naming the file,
+    the table and the key of a bad entry.  ``path`` may name a built-in config (``"paper"``)."""
+    d = read_toml(path)
+    try:
+        config_from_dict(d)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return d

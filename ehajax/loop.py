@@ -36,6 +36,9 @@ __all__ = [
     "Trajectory",
     "Result",
     "closed_loop_field",
+    "initial_state",
+    "measure",
+    "advance",
     "rollout",
     "simulate",
     "simulate_batch",
@@ -320,6 +323,70 @@ def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
     return jnp.clip(u, -cfg.u_max, cfg.u_max), s, jnp.maximum(jnp.abs(u) - cfg.u_max, 0.0)
 
 
+def _initial(sc: Scenario, cfg: SimConfig, dtype):
+    """The packed state y at t = 0 of a scenario already cast to ``dtype``."""
+    n_plant = PLANTS[cfg.plant]
+    X0 = sc.chen0
+    ref0 = reference_derivatives(X0, sc.axis, sc.chen)
+    if sc.x0 is None:
+        zero = jnp.zeros((), dtype)
+        if cfg.plant == "physical":
+            x0 = jnp.stack([jnp.asarray(v, dtype) for v in centre_state(sc.plant, sc.hydraulics, ref0[0], ref0[1])])
+        else:
+            x0 = jnp.stack([ref0[0], ref0[1], zero, zero, zero])
+    else:
+        x0 = sc.x0
+        if x0.shape[-1] != n_plant:
+            raise ValueError(f"Scenario.x0 has {x0.shape[-1]} states; the {cfg.plant} plant has {n_plant}")
+    return jnp.concatenate([x0, jnp.reshape(sc.z0, (1,)), X0])
+
+
+def initial_state(scenario: Scenario, config: SimConfig):
+    """The packed closed-loop state y at t = 0: shape (9,) on the paper plant, (10,) on the
+    physical one (plant states, z0, Chen state), in ``config.dtype``."""
+    dtype = DTYPES[config.dtype]
+    return _initial(_cast(scenario, dtype), config, dtype)
+
+
+def measure(y, scenario: Scenario):
+    """What a controller reads at the packed state ``y``: x = (x1, x2, x3, x4) [m, m/s, Pa, m]
+    (x3 = P1 − P2 on the physical plant) and ref = (r, ṙ, r̈, r⃛) from the Chen state, each (4,)."""
+    sc = _cast(scenario, y.dtype)
+    ys = _unstack(y)
+    return jnp.stack(_measured(ys)), reference_derivatives(y[-3:], sc.axis, sc.chen)
+
+
+def _advance(y, u, scenario: Scenario, config: SimConfig, k=0):
+    sc = _cast(scenario, y.dtype)
+    dt = jnp.asarray(config.dt, y.dtype)
+    u = jnp.asarray(u, y.dtype)
+
+    def step(carry, _):
+        ys, k = carry
+        return (_rk4(ys, u, sc, config.friction, dt, k * dt, None), k + 1), None
+
+    (ys, _), _ = jax.lax.scan(step, (_unstack(y), jnp.asarray(k, jnp.int32)), None, config.control_every)
+    y = jnp.stack(ys)
+    return (y, *measure(y, sc))
+
+
+advance = jax.jit(_advance, static_argnames="config")
+advance.__doc__ = """One controller period of the plant under a held current, for an outside controller.
+
+Args:
+    y: packed state (from :func:`initial_state` or a previous call).
+    u: current [A] held over the period (zero-order hold; no limit applied here).
+    scenario: one scenario (its ``noise`` is not applied: the caller measures).
+    config: ``control_every`` RK4 steps of ``dt`` are taken; ``friction`` and ``plant`` apply.
+    k: plant step index at the start (the disturbance's time is k·dt).
+Returns:
+    ``(y, x, ref)`` at the end of the period: the packed state and :func:`measure` of it.
+
+This is the loop of :func:`rollout` without its controller, so a controller outside JAX (the
+exported C of ``eha export --format c``) can close it sample by sample.  z0 in ``y`` is the
+simulator's own continuous integral and is not what such a controller uses."""
+
+
 def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     """Simulate one scenario (not jitted: compose it with ``grad``/``vmap``/``jit`` freely).
 
@@ -340,19 +407,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     n_rec = n_ctrl // per_rec
 
     n_plant = PLANTS[cfg.plant]
-    X0 = sc.chen0
-    ref0 = reference_derivatives(X0, sc.axis, sc.chen)
-    if sc.x0 is None:
-        zero = jnp.zeros((), dtype)
-        if cfg.plant == "physical":
-            x0 = jnp.stack([jnp.asarray(v, dtype) for v in centre_state(sc.plant, sc.hydraulics, ref0[0], ref0[1])])
-        else:
-            x0 = jnp.stack([ref0[0], ref0[1], zero, zero, zero])
-    else:
-        x0 = sc.x0
-        if x0.shape[-1] != n_plant:
-            raise ValueError(f"Scenario.x0 has {x0.shape[-1]} states; the {cfg.plant} plant has {n_plant}")
-    y0 = jnp.concatenate([x0, jnp.reshape(sc.z0, (1,)), X0])
+    y0 = _initial(sc, cfg, dtype)
     u0, s0, _ = _controller(_unstack(y0), sc, g, cfg)
     limit = None if cfg.u_max is None else cfg.u_max * (1 - 1e-6)
     ps_bound = cfg.max_pressure_ratio

@@ -22,7 +22,7 @@ def test_simulate_acceptance_scenario(tmp_path, capsys):
 
 def test_simulate_grad_plot_and_config(tmp_path):
     out, png = tmp_path / "g.json", tmp_path / "p.png"
-    rc = main(["simulate", "--config", "configs/paper.toml", "--T", "0.02", "--precision", "f64", "--phi", "1e3",
+    rc = main(["simulate", "--config", "paper", "--T", "0.02", "--precision", "f64", "--phi", "1e3",
                "--control-rate", "10000", "--u-max", "--friction", "on", "--grad", "--json", str(out), "--plot", str(png)])
     assert rc == 0
     d = json.loads(out.read_text())
@@ -72,11 +72,40 @@ def test_bad_output_folder(tmp_path, capsys):
     assert "folder does not exist" in capsys.readouterr().err
 
 
-def test_bad_toml_config(tmp_path, capsys):
+@pytest.mark.parametrize("text, says", [
+    ("[plant]\nm = -3\n", "[plant] PlantParams.m must be > 0"),
+    ("[friction]\nFc = \"lots\"\n", "[friction] Fc must be a number, got 'lots'"),
+    ("[sim]\nT = 1\ncontrol_rate = 3e4\n", "[sim] control period"),
+])
+def test_bad_config_names_file_table_and_key(tmp_path, capsys, text, says):
     f = tmp_path / "c.toml"
-    f.write_text("[plant]\nm = -3\n")
+    f.write_text(text)
     assert main(["simulate", "--config", str(f)]) == 2
-    assert "PlantParams.m" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"eha: error: {f}: {says}"), err
+
+
+def test_bad_uncertainty_spec_names_file_table_and_key(tmp_path, capsys):
+    f = tmp_path / "spec.toml"
+    f.write_text("[plant]\nalpha = { dist = \"uniform\", rel = -0.2 }\n")
+    assert main(["sweep", "--gains", "paper", "--uncertainty", str(f), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0] == f"eha: error: {f}: [plant] alpha: rel must be > 0, got -0.2", err
+    assert not (tmp_path / "o").exists()
+
+
+def test_builtin_configs_are_found_by_name_anywhere(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["config"]) == 0
+    listed = capsys.readouterr().out
+    assert "paper\t" in listed and "uncertainty\t" in listed
+    assert main(["config", "uncertainty"]) == 0
+    assert "[digital]" in capsys.readouterr().out
+    assert main(["simulate", "--config", "paper", "--T", "0.01"]) == 0
+    assert main(["config", "nope"]) == 2
+    assert "built in: paper, uncertainty" in capsys.readouterr().err
+    assert main(["simulate", "--config", "nope.toml"]) == 2
+    assert "config file not found: nope.toml (built in: paper, uncertainty)" in capsys.readouterr().err
 
 
 def test_help_exits_0(capsys):

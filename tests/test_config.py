@@ -4,7 +4,7 @@ from ehajax import config_from_dict, load_config
 
 
 def test_paper_config_file(tmp_path):
-    s = config_from_dict(load_config("configs/paper.toml"))
+    s = config_from_dict(load_config("paper"))
     assert s.gains.k1 == pytest.approx(827.9166667)
     assert s.sim.friction == "off" and s.sim.n_steps == 100_000 and s.axis == 0
 

@@ -319,3 +319,26 @@ def test_delay_hurts_tracking():
 def test_bad_delay_raises():
     with pytest.raises(ValueError, match="delay"):
         SimConfig(delay=-1)
+
+
+@pytest.mark.parametrize("plant", ["paper", "physical"])
+def test_advance_closed_by_the_law_outside_reproduces_the_loop(plant):
+    """initial_state / measure / advance, closed sample by sample by ehajax.control with the
+    simulator's own z0, give the simulator's trajectory: the hook an outside controller uses."""
+    from ehajax import advance, control, initial_state, measure
+
+    sc = Scenario(chen0=jnp.array(PAPER_CHEN_START), axis=2, plant=PlantParams(M=200.0))
+    cfg = SimConfig(T=2e-3, dt=1e-5, control_every=10, friction="hard", u_max=0.01, dtype="float64",
+                    record_every=10, plant=plant)
+    g = paper_placed_gains()
+    tr = simulate(g, sc, cfg).trajectory
+    y = initial_state(sc, cfg)
+    np.testing.assert_allclose(np.asarray(y[:2]), np.asarray(tr.x[0, :2]))
+    x, ref = measure(y, sc)
+    xs = [x]
+    for j in range(cfg.n_steps // cfg.control_every):
+        u, _ = control(x, y[-4], ref, sc.plant, g)
+        y, x, ref = advance(y, jnp.clip(u, -0.01, 0.01), sc, cfg, j * cfg.control_every)
+        xs.append(x)
+    np.testing.assert_allclose(np.stack(xs), np.asarray(tr.x[:, :4]), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ref), np.asarray(tr.ref[-1]), rtol=1e-12)

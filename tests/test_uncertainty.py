@@ -6,14 +6,14 @@ from tuning.uncertainty import load_spec, spec_from_dict, unit_samples
 
 
 def test_shipped_spec_parses_and_names_its_uncertain_values():
-    spec = load_spec("configs/uncertainty.toml")
+    spec = load_spec("uncertainty")
     assert spec.method == "lhs" and spec.segments == 3 and spec.digital.delay == 1
     assert {"plant.m", "plant.alpha", "plant.M", "friction.Fc", "disturbance.step", "disturbance.freq"} <= set(spec.uncertain)
     assert spec.value("noise.x3").dist is None and spec.value("noise.x3").a == 2e4
 
 
 def test_same_seed_same_samples_other_seed_other_samples():
-    spec = load_spec("configs/uncertainty.toml")
+    spec = load_spec("uncertainty")
     a, b, c = spec.sample(50, 3), spec.sample(50, 3), spec.sample(50, 4)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert not np.array_equal(a["plant.m"], c["plant.m"])

@@ -1,4 +1,4 @@
-"""The ``eha`` command line: ``eha simulate``, ``reproduce``, ``bench``, ``tune``, ``sweep``, ``export``, ``check-grad``.
+"""The ``eha`` command line: ``eha simulate``, ``reproduce``, ``bench``, ``tune``, ``sweep``, ``export``, ``config``, ``check-grad``.
 
 Bad input anywhere prints one line ``eha: error: …`` on stderr and exits with status 2,
 without a traceback and without writing a partial output file.
@@ -182,11 +182,29 @@ def _parser() -> argparse.ArgumentParser:
     mt.add_argument("--out", default="results/methods", help="output folder (default results/methods)")
     mt.set_defaults(run=_methods)
 
-    e = sub.add_parser("export", help="convert gains.json to csv, toml or a C header",
-                       description="Convert a gain table; writes to --out or stdout.")
+    cf = sub.add_parser("config", help="print a built-in config file (to copy and edit), or list them",
+                        description="Without a name: list the built-in configs.  With one: print it, e.g. "
+                                    "`eha config uncertainty > my_spec.toml`.")
+    cf.add_argument("name", nargs="?", help="paper or uncertainty")
+    cf.set_defaults(run=_config)
+
+    e = sub.add_parser("export", help="convert gains.json to csv, toml, a C header, or C99 controller code",
+                       description="Convert a gain table; writes to --out or stdout.  --format c writes "
+                                   "ehajax_controller.h/.c into the folder --out: the control law (24) of one row "
+                                   "with its gains, current limit, sample period, delay and model constants, "
+                                   "ready to compile into a controller (README: Deploying gains).")
     e.add_argument("table", help="gains.json")
-    e.add_argument("--format", choices=("csv", "toml", "c-header"), required=True)
-    e.add_argument("--out", metavar="F", help="output file (default stdout)")
+    e.add_argument("--format", choices=("csv", "toml", "c-header", "c"), required=True)
+    e.add_argument("--out", metavar="F", help="output file (default stdout); for --format c a folder (required)")
+    e.add_argument("--row", type=int, help="c: the row to export (required when the table has several)")
+    e.add_argument("--precision", choices=("double", "float"), default="double",
+                   help="c: arithmetic of the law (default double; the API is double either way)")
+    e.add_argument("--rate", type=float, metavar="HZ", help="c: controller sample rate (default: the table's)")
+    e.add_argument("--delay", type=int, metavar="N", help="c: computation delay [samples] (default: the table's)")
+    e.add_argument("--u-max", metavar="A", help="c: current limit [A], or 'none' (default: the table's)")
+    e.add_argument("--check", action="store_true",
+                   help="c: compile the export with the system C compiler and compare it with the simulator "
+                        "(10 000 random inputs, and a 1 s closed loop on a held-out segment)")
     e.set_defaults(run=_export)
 
     c = sub.add_parser("check-grad", help="autodiff vs central finite differences of the objective, per parameter",
@@ -212,8 +230,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="gains.json, gains.json#ROW, paper (placed design) or paper-table; several = compare them")
     w.add_argument("--row", type=int, default=0, help="row of each gains.json without #ROW (default 0)")
     w.add_argument("--samples", type=int, default=1000, help="number of uncertainty samples (default 1000)")
-    w.add_argument("--uncertainty", default="configs/uncertainty.toml", metavar="SPEC.toml",
-                   help="uncertainty spec (default configs/uncertainty.toml)")
+    w.add_argument("--uncertainty", default="uncertainty", metavar="SPEC.toml",
+                   help="uncertainty spec file (default: the built-in one, 'uncertainty'; print it with "
+                        "eha config uncertainty)")
     w.add_argument("--seed", type=int, default=0, help="seed of the samples, segments and noise (default 0)")
     w.add_argument("--plant", choices=("paper", "physical"),
                    help="plant model of the runs (default: the spec's [digital] plant, else paper)")
@@ -400,10 +419,29 @@ def _methods(a) -> int:
     return 0
 
 
+def _config(a) -> int:
+    from ehajax.config import builtin_configs, find_config
+
+    if a.name is None:
+        for name, path in builtin_configs().items():
+            print(f"{name}\t{path}")
+        return 0
+    if a.name not in builtin_configs():
+        raise ValueError(f"no built-in config {a.name!r} (built in: {', '.join(builtin_configs())})")
+    sys.stdout.write(find_config(a.name).read_text())
+    return 0
+
+
 def _export(a) -> int:
     from tuning.table import export, load
 
-    text = export(load(a.table), a.format)
+    table = load(a.table)
+    if a.format == "c":
+        return _export_c(a, table)
+    given = [f"--{k.replace('_', '-')}" for k in ("row", "rate", "delay", "u_max") if getattr(a, k) is not None]
+    if given or a.check or a.precision != "double":
+        raise ValueError(f"{' '.join(given + ['--check'] * a.check) or '--precision'} only applies to --format c")
+    text = export(table, a.format)
     if a.out:
         from tuning.io import atomic_write_text, check_writable
 
@@ -411,6 +449,46 @@ def _export(a) -> int:
     else:
         sys.stdout.write(text)
     return 0
+
+
+def _export_c(a, table) -> int:
+    from tuning.ccode import spec_from_table, write
+
+    if not a.out:
+        raise ValueError("--format c writes two files: give the folder with --out DIR")
+    from pathlib import Path
+
+    u_max = "table"
+    if a.u_max is not None:
+        try:
+            u_max = None if a.u_max.lower() == "none" else float(a.u_max)
+        except ValueError:
+            raise ValueError(f"--u-max must be a current [A] or 'none', got {a.u_max!r}") from None
+    spec = spec_from_table(table, a.row, rate_hz=a.rate, delay=a.delay, u_max=u_max, precision=a.precision,
+                           name=a.table)
+    for path in write(spec, Path(a.out)):
+        print(f"wrote {path}")
+    limit = "no current limit" if spec.u_max is None else f"|u| <= {spec.u_max:g} A"
+    print(f"{spec.gains.switch} law, {spec.rate_hz:g} Hz, delay {spec.delay} sample(s), {limit}, {spec.precision}")
+    if not a.check:
+        return 0
+    import dataclasses
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import ehajax as eh
+    from tuning.ccheck import compiler, verify
+
+    if compiler() is None:
+        raise ValueError("--check needs a C compiler: none found (set CC, or install cc/gcc/clang)")
+    prov = table.get("provenance") or {}
+    row = table["rows"][a.row or 0]
+    lo, hi = ((row.get("condition") or {}).get("M") or [300.0, 300.0])[:2]
+    X = eh.sample_segments(1, seed=int((prov.get("heldout") or {}).get("seed", 0)), split="heldout")
+    scenario = eh.Scenario(chen0=X[0], axis=0, plant=dataclasses.replace(spec.model, M=0.5 * (lo + hi)))
+    print(f"checking with {compiler()} on held-out segment 0 (x axis, M = {0.5 * (lo + hi):g} N, hard friction)")
+    return 0 if verify(spec, scenario) else 1
 
 
 def _check_grad(a) -> int:
@@ -462,13 +540,10 @@ def _sweep(a) -> int:
 
     distributed.initialize(a.coordinator, a.num_processes, a.process_id, auto=a.distributed)
     from tuning.sweep import SweepSettings, resolve_gains, run_sweep
-    import ehajax as eh
-    from tuning.uncertainty import spec_from_dict
+    from tuning.uncertainty import load_spec
 
-    d = eh.read_toml(a.uncertainty, "uncertainty spec")
-    if a.plant is not None:  # into the spec itself, so the manifest and summary record it
-        d.setdefault("digital", {})["plant"] = a.plant
-    spec = spec_from_dict(d)
+    # --plant goes into the spec itself, so the manifest and summary record it
+    spec = load_spec(a.uncertainty, **({"digital": {"plant": a.plant}} if a.plant is not None else {}))
     sources = resolve_gains(a.gains, a.row)
     settings = SweepSettings(samples=a.samples, seed=a.seed, chunk=a.chunk, sensitivity_samples=a.sensitivity_samples,
                              sensitivity_step=a.sensitivity_step)

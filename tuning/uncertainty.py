@@ -1,6 +1,6 @@
 """Uncertainty spec (TOML) → seeded samples of plant, friction, disturbance and sensor values.
 
-A spec file (see ``configs/uncertainty.toml``)::
+A spec file (the default is built in: ``ehajax/configs/uncertainty.toml``, by name ``uncertainty``)::
 
     [sampling]    method = "lhs" | "random"
     [reference]   segments = 3 (Chen segments per sample, axes x, y, z in turn), length = 1.0 [s]
@@ -266,9 +266,19 @@ def spec_from_dict(d: dict) -> UncertaintySpec:
     return spec
 
 
-def load_spec(path) -> UncertaintySpec:
-    """Parse and check an uncertainty spec TOML file."""
-    return spec_from_dict(eh.read_toml(path, "uncertainty spec"))
+def load_spec(path, **changes) -> UncertaintySpec:
+    """Parse and check an uncertainty spec TOML file (a path, or ``"uncertainty"``: the built-in
+    default); a bad entry raises ``ValueError`` naming the file, the table and the key.
+
+    ``changes`` = ``{table: {key: value}}`` override entries of the file before it is checked.
+    """
+    d = eh.read_toml(path, "uncertainty spec")
+    for table, entries in changes.items():
+        d.setdefault(table, {}).update(entries)
+    try:
+        return spec_from_dict(d)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
 
 
 _PLANT = tuple(_NOMINAL["plant"])

@@ -8,7 +8,7 @@ from tuning.uncertainty import load_spec, spec_from_dict, unit_samples
 def test_shipped_spec_parses_and_names_its_uncertain_values():
     spec = load_spec("uncertainty")
     assert spec.method == "lhs" and spec.segments == 3 and spec.digital.delay == 1
-    assert {"plant.m", "plant.alpha", "plant.M", "friction.Fc", "disturbance.step", "disturbance.freq"} <= set(spec.uncertain)
+    assert {"plant.m", "plant.bulk", "plant.M", "friction.Fc", "disturbance.step", "disturbance.freq"} <= set(spec.uncertain)
     assert spec.value("noise.x3").dist is None and spec.value("noise.x3").a == 2e4
 
 
@@ -69,3 +69,19 @@ def test_bad_spec_raises_a_clear_error(d, match):
     with pytest.raises(ValueError, match=match):
         spec = spec_from_dict(d)
         spec.sample(2000, 0)
+
+
+def test_bulk_factor_scales_alpha_beta_and_gamma_together():
+    """α, β, γ are all ∝ βe/Vt (eq 6): ``plant.bulk`` multiplies the three, so the flow-to-velocity
+    ratio γ/α keeps its own spread only."""
+    from tuning.uncertainty import scenario_fields
+
+    spec = spec_from_dict({"plant": {"bulk": {"dist": "lognormal", "rel": 0.25}, "gamma": {"dist": "normal", "rel": 0.05}}})
+    d = spec.sample(400, 1)
+    f = scenario_fields(d, np.arange(400), np.zeros((400, 2), np.uint32), np.float64)
+    np.testing.assert_allclose(f["plant"].alpha, 1.51e10 * d["plant.bulk"], rtol=1e-12)
+    np.testing.assert_allclose(f["plant"].beta, 1.0 * d["plant.bulk"], rtol=1e-12)
+    np.testing.assert_allclose(f["plant"].gamma, d["plant.gamma"] * d["plant.bulk"], rtol=1e-12)
+    ratio = f["plant"].gamma / f["plant"].alpha
+    assert np.std(np.log(ratio)) < 0.07 < np.std(np.log(f["plant"].alpha))
+    assert f["model"].alpha == 1.51e10  # the controller keeps the nominal model

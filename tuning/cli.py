@@ -126,7 +126,21 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--M-range", type=_floats(2), default=[0.0, 600.0], metavar="LO,HI", help="disturbance range [N]")
     t.add_argument("--n-M", type=int, default=3, help="training M values per condition")
     t.add_argument("--schedule", metavar="M=V1,V2,...", help="tune one row per M bucket, e.g. M=0,150,300,450,600")
-    t.add_argument("--objective", choices=("mean", "cvar", "max"), default="mean", help="aggregate over scenarios")
+    t.add_argument("--objective", choices=("mean", "cvar", "mean_cvar", "max"),
+                   help="aggregate over scenarios: mean (the default), cvar (the worst --cvar-alpha fraction), "
+                        "mean_cvar (their sum; the default with --uncertainty) or max (smooth)")
+    t.add_argument("--cvar-alpha", type=float, default=0.1, help="tail fraction of cvar and mean_cvar (default 0.1)")
+    t.add_argument("--uncertainty", metavar="SPEC.toml",
+                   help="robust tuning: train on plants drawn from this uncertainty spec (a file, or 'uncertainty' for "
+                        "the built-in one), fresh at every step; the controller rate, delay and current limit come "
+                        "from the spec unless given; adds a validation on held-out drawn plants")
+    t.add_argument("--plants", type=int, default=64, help="with --uncertainty: plant draws per step (default 64)")
+    t.add_argument("--pressure-weight", type=float,
+                   help="weight of the |x3| > 0.9 Ps penalty in the cost (default 100; with --uncertainty 1)")
+    t.add_argument("--init", metavar="gains.json#N",
+                   help="start every row from this table row (or 'paper') instead of the paper's placed design")
+    t.add_argument("--heldout-plants", type=int, default=1000,
+                   help="with --uncertainty: drawn plants of the held-out check (default 1000)")
     t.add_argument("--space", choices=("eigs", "raw"), default="eigs", help="parametrisation (default eigs)")
     t.add_argument("--complex-pair", action="store_true", help="eigenvalues as a conjugate pair + a real one")
     t.add_argument("--chattering-budgets", type=_floats(), default=[0.1, 0.5, 2.0, float("inf")], metavar="B1,B2,...",
@@ -160,8 +174,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--plant", choices=("paper", "physical"), default="paper",
                    help="plant of the held-out validation (training always runs the paper plant (27), the "
                         "controller's design model; default paper)")
-    t.add_argument("--delay", type=int, default=0, metavar="N",
-                   help="computation delay of the controller in samples, in training and validation (default 0)")
+    t.add_argument("--delay", type=int, metavar="N",
+                   help="computation delay of the controller in samples, in training and validation (default 0; "
+                        "with --uncertainty the spec's)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", default="results/tuned", help="output folder (default results/tuned)")
     t.add_argument("--config", metavar="F", help="TOML config for plant/friction/reference parameters")
@@ -372,6 +387,7 @@ def _tune(a) -> int:
     from pathlib import Path
 
     d = _load(a)
+    from tuning.objective import Weights
     from tuning.tune import TuneSettings, tune
 
     schedule = None
@@ -381,17 +397,34 @@ def _tune(a) -> int:
             schedule = tuple(float(v) for v in text.split(","))
         except ValueError:
             raise ValueError(f"--schedule must look like M=0,150,300, got {a.schedule!r}") from None
+    digital = {"delay": 0 if a.delay is None else a.delay}
+    if a.uncertainty is not None:
+        from tuning.uncertainty import load_spec
+
+        spec = load_spec(a.uncertainty)
+        digital = {"control_rate": spec.digital.rate_hz, "u_max": spec.digital.u_max,
+                   "delay": spec.digital.delay if a.delay is None else a.delay}
     s = TuneSettings(method=a.method, iters=a.iters, segments=a.segments, segment_length=a.segment_length,
-                     M_range=tuple(a.M_range), n_M=a.n_M, schedule=schedule, objective=a.objective, seed=a.seed,
+                     M_range=tuple(a.M_range), n_M=a.n_M, schedule=schedule, seed=a.seed,
+                     objective=a.objective or ("mean_cvar" if a.uncertainty else "mean"), cvar_alpha=a.cvar_alpha,
+                     uncertainty=a.uncertainty, plants=a.plants, heldout_plants=a.heldout_plants, init=a.init, **digital,
+                     weights=Weights(x3_over=a.pressure_weight if a.pressure_weight is not None
+                                     else (1.0 if a.uncertainty else Weights().x3_over)),
                      space=a.space, complex_pair=a.complex_pair,
                      budgets=tuple(float(b.real) if isinstance(b, complex) else float(b) for b in a.chattering_budgets),
                      phi0=a.phi0, branch=a.branch, train_friction=a.train_friction, warm_iters=a.warm_iters, estimator=a.estimator,
                      surrogate=not a.no_surrogate, continuation=a.continuation, population=a.population, lr=a.lr, grad_mode=a.grad_mode, dt=a.dt,
-                     heldout_segments=a.heldout_segments, delay=a.delay, plant=a.plant)
+                     heldout_segments=a.heldout_segments, plant=a.plant)
     import ehajax as eh
 
     setup = eh.config_from_dict(d)
-    r = tune(s, Path(a.out), plant=setup.plant, friction=setup.friction, chen=setup.chen, progress=not a.quiet)
+    init = None
+    if a.init is not None:
+        from tuning.sweep import resolve_gains
+
+        init = resolve_gains([a.init])[0].gains
+    r = tune(s, Path(a.out), plant=setup.plant, friction=setup.friction, chen=setup.chen, progress=not a.quiet,
+             init=init)
     print(f"wrote {a.out}/gains.json, gains.csv, validation.md, figures ({r['wall_s']:.0f} s)")
     return 0
 

@@ -7,8 +7,9 @@ Per-scenario cost (all terms differentiable through the smoothed law, dimensionl
       + w_u  · u_over_ms / u_max²                       commanded current beyond the limit
       + w_p  · x3_over_ms                               |x3| above pressure_margin·Ps (0.9 Ps)
 
-Aggregates over scenarios: ``mean`` (default), ``cvar`` (mean of the worst α fraction) and
-``max`` (smooth max, τ·log-mean-exp(J/τ) with τ relative to the batch mean).
+Aggregates over scenarios: ``mean`` (default), ``cvar`` (mean of the worst α fraction),
+``mean_cvar`` (their sum: the mean plus the tail, for batches of drawn plants) and ``max``
+(smooth max, τ·log-mean-exp(J/τ) with τ relative to the batch mean).
 
 A chattering budget b [A/s] is a constraint on the batch mean of Σ|Δu| per second, r, handled
 by a log barrier, relative to the aggregate A (so its pull does not depend on the cost's scale):
@@ -32,10 +33,10 @@ import numpy as np
 
 import ehajax as eh
 
-__all__ = ["Weights", "scenario_set", "costs", "aggregate_costs", "chattering_rate", "barrier", "Objective", "spread",
+__all__ = ["Weights", "scenario_set", "costs", "cvar", "aggregate_costs", "chattering_rate", "barrier", "Objective", "spread",
            "AGGREGATES"]
 
-AGGREGATES = ("mean", "cvar", "max")
+AGGREGATES = ("mean", "cvar", "mean_cvar", "max")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,13 +104,22 @@ def barrier(rate, budget: float, mu: float):
     return jnp.where(x < 1.0, 1.0 - mu * jnp.log1p(-jnp.minimum(x, 1.0 - 1e-6)), jnp.inf)
 
 
+def cvar(J, alpha: float):
+    """Conditional value at risk of costs J (B,): the mean of the ⌈α·B⌉ largest."""
+    if not 0 < alpha <= 1:
+        raise ValueError(f"CVaR fraction must be in (0, 1], got {alpha!r}")
+    k = max(1, int(np.ceil(alpha * J.shape[0])))
+    return jnp.mean(jax.lax.top_k(J, k)[0])
+
+
 def aggregate_costs(J, kind: str = "mean", alpha: float = 0.2, tau: float = 0.1):
     """Batch objective from per-scenario costs J (B,)."""
     if kind == "mean":
         return jnp.mean(J)
     if kind == "cvar":
-        k = max(1, int(np.ceil(alpha * J.shape[0])))
-        return jnp.mean(jax.lax.top_k(J, k)[0])
+        return cvar(J, alpha)
+    if kind == "mean_cvar":
+        return jnp.mean(J) + cvar(J, alpha)
     if kind == "max":
         t = tau * jax.lax.stop_gradient(jnp.mean(J)) + 1e-12
         return t * (jax.nn.logsumexp(J / t) - jnp.log(J.shape[0]))
@@ -134,10 +144,19 @@ class Objective:
     branch: float = 0.0
     budget: float = float("inf")
     mu: float = 0.05
+    alpha: float = 0.2  # the tail fraction of ``cvar`` and ``mean_cvar``
+    #: The last ``n_budget`` scenarios of the batch only measure the chattering budget; the cost
+    #: aggregates the others.  0: every scenario counts for both (robust tuning: the budget on a
+    #: fixed nominal batch, the cost on the step's drawn plants).
+    n_budget: int = 0
 
     def __post_init__(self):
         if self.kind not in AGGREGATES:
             raise ValueError(f"objective must be one of {AGGREGATES}, got {self.kind!r}")
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"CVaR fraction must be in (0, 1], got {self.alpha!r}")
+        if not 0 <= self.n_budget < self.n:
+            raise ValueError(f"n_budget must leave scenarios for the cost: {self.n_budget} of {self.n}")
         if not (self.budget > 0 and self.mu > 0):
             raise ValueError(f"chattering budget and barrier weight must be > 0, got {self.budget!r}, {self.mu!r}")
 
@@ -168,8 +187,11 @@ class Objective:
     def from_metrics(self, m: eh.Metrics):
         """The objective of one batch from its metrics (leaves of shape (B,)): what ``self(θ)``
         returns when the run at θ gave ``m``."""
-        rate = jnp.mean(chattering_rate(m, self.config))
-        return aggregate_costs(costs(m, self.config, self.weights), self.kind) * barrier(rate, self.budget, self.mu)
+        rate = chattering_rate(m, self.config)
+        J = costs(m, self.config, self.weights)
+        if self.n_budget:
+            rate, J = rate[-self.n_budget:], J[: -self.n_budget]
+        return aggregate_costs(J, self.kind, self.alpha) * barrier(jnp.mean(rate), self.budget, self.mu)
 
     def __call__(self, theta, phi=None):
         J, m = self.per_scenario(theta, phi)

@@ -100,7 +100,7 @@ def _linesearch():
 def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.05, clip: float = 1.0,
             estimator: str = "auto", grad_mode: str = "fwd", smoothing: Smoothing = Smoothing(), phi=None,
             growth=None, validate=None, val_every: int = 10, patience: int = 3, max_rejections: int = 6,
-            log=None, progress: bool = True, it0: int = 0, label: str | None = None):
+            log=None, progress: bool = True, it0: int = 0, label: str | None = None, resample=None):
     """Gradient descent with step acceptance on θ: no accepted step makes the objective worse.
 
     ``method``: ``adam`` (optax adam + global-norm clipping, then a backtracking line search on
@@ -125,6 +125,11 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     after ``patience`` checks without improvement and the best validated θ is returned.  It also
     stops after ``max_rejections`` rejected steps in a row: θ is then at a point that no step the
     line search tries improves on.
+
+    ``resample(k) -> Scenario`` (optional) gives step k its own batch (same shapes), in place of
+    ``objective.scenarios``: the value and gradient at θ, the line search and the acceptance test
+    of that step all run on it (common random numbers), so a step is accepted when it improves
+    on the current θ over that step's draw.
     Returns ``(θ, history)``.
     """
     if method not in DESCENT:
@@ -168,6 +173,8 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     for k in range(iters):
         t0 = time.perf_counter()
         row = {"iter": it0 + k, "method": name}
+        if resample is not None:
+            sc = resample(it0 + k)
         use = estimator
         if estimator == "auto":
             if rate is None:  # else: the accepted trial's rate, measured last step
@@ -186,6 +193,14 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
         row.update(estimator=use, objective=val, grad_norm=float(np.linalg.norm(g)),
                    theta=np.asarray(theta).tolist(), params=space.describe(theta))
         if not np.isfinite(val) or not np.all(np.isfinite(g)):
+            if resample is not None and n_rejected + 1 < max_rejections:
+                # this draw puts the current θ over the budget (or out of reach): skip to the next draw
+                n_rejected += 1
+                row.update(accepted=False, skipped="non-finite objective or gradient on this draw",
+                           s=time.perf_counter() - t0, traj_s=traj_s)
+                _record(history, log, row)
+                bar.update(1)
+                continue
             row["stopped"] = "non-finite objective or gradient at the current θ"
             _record(history, log, row)
             break
@@ -236,12 +251,14 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
 
 
 def cem(objective, theta0, phi: float, generations: int, population: int = 32, elite: float = 0.25,
-        sigma0: float = 1.0, seed: int = 0, log=None, progress: bool = True, it0: int = 0):
+        sigma0: float = 1.0, seed: int = 0, log=None, progress: bool = True, it0: int = 0, resample=None):
     """Cross-entropy method: diagonal Gaussian in θ, refit to the elite fraction each generation.
 
     Every generation is one call of the jitted objective on the whole population (P·B
     scenarios in one batch, sharded like ``objective.scenarios``).  Deterministic for a fixed seed (NumPy generator).  Diverged
-    candidates count with infinite cost.
+    candidates count with infinite cost.  ``resample(g) -> Scenario`` (optional) gives
+    generation g its own batch, common to the whole population; the best θ is then the best of
+    its own generation's draw, so ``objective`` values of different generations are not compared.
     """
     space = objective.space
     rng = np.random.default_rng(seed)
@@ -256,7 +273,10 @@ def cem(objective, theta0, phi: float, generations: int, population: int = 32, e
         t0 = time.perf_counter()
         pop = np.clip(mean + std * rng.standard_normal((population, mean.size)), lo, hi)
         pop[0] = np.clip(mean, lo, hi)  # keep the current mean in the race
-        vals = np.asarray(f(jnp.asarray(pop, jnp.float32), objective.scenarios), np.float64)
+        sc = objective.scenarios if resample is None else resample(it0 + gen)
+        if resample is not None:
+            best_val = np.inf  # another draw: the incumbent is the current mean (pop[0]), re-evaluated
+        vals = np.asarray(f(jnp.asarray(pop, jnp.float32), sc), np.float64)
         vals = np.where(np.isfinite(vals), vals, np.inf)
         order = np.argsort(vals, kind="stable")
         el = pop[order[:n_elite]]
@@ -269,4 +289,6 @@ def cem(objective, theta0, phi: float, generations: int, population: int = 32, e
                                "generation_best": float(vals[order[0]]), "generation_median": float(np.median(vals)),
                                "theta": best_theta.tolist(), "params": space.describe(best_theta),
                                "std": std.tolist(), "s": time.perf_counter() - t0})
+    if resample is not None:  # each generation's best won on its own draw: the distribution's mean is the estimate
+        best_theta = np.clip(mean, lo, hi)
     return best_theta, history

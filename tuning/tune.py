@@ -41,9 +41,11 @@ import ehajax as eh
 
 from .io import atomic_write_json, atomic_write_text
 from .objective import Objective, Weights, scenario_set, spread
+from .robust import failure_summary, plant_batch, with_budget_batch
 from .optimize import ESTIMATORS, Smoothing, cem, descend
 from .space import Space
 from .table import dumps_json, row_from_gains, to_csv
+from .uncertainty import load_spec
 
 __all__ = ["TuneSettings", "tune", "validation_config", "heldout_M", "METHODS"]
 
@@ -85,6 +87,13 @@ class TuneSettings:
     val_segments: int = 2
     delay: int = 0
     plant: str = "paper"
+    uncertainty: str | None = None
+    plants: int = 64
+    val_plants: int = 128
+    heldout_plants: int = 1000
+    cvar_alpha: float = 0.1
+    budget_segments: int = 2
+    init: str | None = None
     weights: Weights = Weights()
 
     def __post_init__(self):
@@ -92,7 +101,8 @@ class TuneSettings:
             raise ValueError(f"--method must be one of {METHODS}, got {self.method!r}")
         if self.method == "cma":
             raise ValueError("--method cma is not implemented; use cem (the population method) or hybrid")
-        for k in ("iters", "warm_iters", "segments", "n_M", "population", "heldout_segments", "heldout_n_M", "val_segments"):
+        for k in ("iters", "warm_iters", "segments", "n_M", "population", "heldout_segments", "heldout_n_M", "val_segments",
+                  "plants", "val_plants", "heldout_plants", "budget_segments"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)!r}")
         lo, hi = self.M_range
@@ -116,6 +126,10 @@ class TuneSettings:
             raise ValueError(f"--plant must be one of {tuple(eh.PLANTS)}, got {self.plant!r}")
         if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
             raise ValueError(f"--delay must be an integer >= 0 (controller samples), got {self.delay!r}")
+        if not 0 < self.cvar_alpha <= 1:
+            raise ValueError(f"--cvar-alpha must be in (0, 1], got {self.cvar_alpha!r}")
+        if self.uncertainty is not None and self.schedule is not None:
+            raise ValueError("--uncertainty draws M from the spec: it does not combine with --schedule")
 
 
 def validation_config(T: float = 1.0, delay: int = 0, plant: str = "paper") -> eh.SimConfig:
@@ -204,8 +218,11 @@ def _feasible_start(obj: Objective, theta: np.ndarray, say) -> np.ndarray:
 
 
 def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.FrictionParams(), chen=eh.ChenParams(),
-         progress: bool = True, say=print) -> dict:
-    """Run the whole job and write gains.json, gains.csv, validation.{md,json}, tune_log.jsonl, figures."""
+         progress: bool = True, say=print, init: eh.Gains | None = None) -> dict:
+    """Run the whole job and write gains.json, gains.csv, validation.{md,json}, tune_log.jsonl, figures.
+
+    ``init`` (``--init``): every row starts from these gains (k0..k4 and φ) instead of the
+    paper's placed design."""
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     every = eh.SimConfig.control_every_for(s.control_rate, s.dt)
@@ -222,23 +239,48 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
 
     rows, validation, runs = [], [], []
     paper = eh.paper_placed_gains(plant)
+    spec = load_spec(s.uncertainty) if s.uncertainty is not None else None
+    if spec is not None:  # drawn plants, checked under the spec's own digital setting (noise, disturbance, 1e-5 s)
+        drawn_cfg = dataclasses.replace(spec.digital.sim_config(s.heldout_T), u_max=s.u_max, delay=s.delay)
+        drawn = plant_batch(spec, s.heldout_plants, s.seed, "heldout", pool=s.heldout_segments, chen=chen)
     for ci, cond in enumerate(_conditions(s)):
         lo, hi = cond["M"]
-        train, train_info = scenario_set(s.segments, s.seed, "train", cond["train_M"], plant=plant,
-                                         friction=friction, chen=chen)
-        val, _ = scenario_set(s.val_segments, s.seed, "val", cond["train_M"][:: max(1, len(cond["train_M"]) // 2)],
-                              plant=plant, friction=friction, chen=chen)
-        probe, _ = scenario_set(2, s.seed, "train", [lo, hi], plant=plant, friction=friction, chen=chen)
+        resample = None
+        if spec is None:
+            train, train_info = scenario_set(s.segments, s.seed, "train", cond["train_M"], plant=plant,
+                                             friction=friction, chen=chen)
+            val, _ = scenario_set(s.val_segments, s.seed, "val", cond["train_M"][:: max(1, len(cond["train_M"]) // 2)],
+                                  plant=plant, friction=friction, chen=chen)
+            probe, _ = scenario_set(2, s.seed, "train", [lo, hi], plant=plant, friction=friction, chen=chen)
+            what = f"{s.segments} segments x 3 axes x {len(cond['train_M'])} M"
+        else:
+            # Training draws leave the sensor noise out and the chattering budget is measured on a fixed
+            # nominal batch appended to each draw (Objective.n_budget): the budget then means what it means
+            # in the nominal tables (Σ|Δu|/s of the nominal plant without noise).  Measured first: with the
+            # budget on each noisy draw's mean, the current θ was over it on 9 of the 20 draws before the
+            # descent stopped, and the row it left was sluggish (4.9 mm sweep mean, 91.5 % failures).
+            nominal, _ = scenario_set(s.budget_segments, s.seed, "train", cond["train_M"], plant=plant,
+                                      friction=friction, chen=chen)
+            n_budget = int(nominal.chen0.shape[0])
+            draw = lambda k: spread(with_budget_batch(  # noqa: E731
+                plant_batch(spec, s.plants, s.seed, "train", k, pool=s.segments, chen=chen, noise=False), nominal))
+            train, resample = draw(0), draw
+            val = plant_batch(spec, s.val_plants, s.seed, "val", pool=max(2, s.val_segments), chen=chen, noise=False)
+            probe = plant_batch(spec, 4, s.seed, "probe", pool=2, chen=chen, noise=False)
+            what = (f"{s.plants} plants drawn from {s.uncertainty}, fresh each step, on {s.segments} segments, "
+                    f"+ {n_budget} nominal for the chattering budget")
         ho_M = heldout_M(lo, hi, s.heldout_n_M, s.seed + ci, cond["train_M"])
         held, held_info = scenario_set(s.heldout_segments, s.seed, "heldout", ho_M, plant=plant, friction=friction,
                                        chen=chen)
         train, val = spread(train), spread(val)
-        say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {train.chen0.shape[0]} training scenarios ({s.segments} "
-            f"segments x 3 axes x {len(cond['train_M'])} M), {len(held_info['M'])} held-out, method {s.method}")
-        results = {}
+        say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {train.chen0.shape[0]} training scenarios ({what}), "
+            f"{len(held_info['M'])} held-out, method {s.method}")
+        results, on_drawn = {}, {}
         for name, g in (("paper placed (sign)", paper), ("paper table (sign)", eh.paper_table_gains())):
             m = eh.simulate_batch(g, held, hard_cfg).metrics
             results[name] = (m, _summary(m, s.heldout_T))
+            if spec is not None:
+                on_drawn[name] = failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
         contenders = {"paper placed (sign)": paper}
         start = None  # the row before, for the continuation
         for budget in sorted(s.budgets, reverse=True):
@@ -260,12 +302,13 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             d_law, d_branch = ("tanh", s.branch) if surrogate else (law, branch)
             space = Space(s.space, s.complex_pair, plant, tune_phi=law != "sign")
             d_space = Space(s.space, s.complex_pair, plant, tune_phi=d_law != "sign")
-            obj = Objective(space, train, train_cfg, s.weights, s.objective, switch=law, branch=branch, budget=budget)
+            obj = Objective(space, train, train_cfg, s.weights, s.objective, switch=law, branch=branch, budget=budget,
+                            alpha=s.cvar_alpha, n_budget=0 if spec is None else n_budget)
             d_obj = dataclasses.replace(obj, space=d_space, switch=d_law, branch=d_branch)
             # validation judges tracking with the row's own law, not the training constraint: with the
             # barrier, a validation split just over the budget is +inf, never improves, and stopped the
             # descent early while its training objective was still falling (measured)
-            val_obj = dataclasses.replace(obj, scenarios=val, config=eval_cfg, budget=float("inf"))
+            val_obj = dataclasses.replace(obj, scenarios=val, config=eval_cfg, budget=float("inf"), n_budget=0)
             val_jit = jax.jit(val_obj.of_scenarios)
             n_law = len(space.names)  # the surrogate's θ ends with one more entry, log(k4/φ)
             validate = lambda th, v=val_jit, vo=val_obj, n=n_law: v(th[:n], None, vo.scenarios)  # noqa: E731
@@ -282,20 +325,20 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             warm = start is not None and s.continuation
             iters = s.warm_iters if warm else s.iters
             n_cem = iters if method == "cem" else (iters // 2 if method == "hybrid" else 0)
-            g_start = paper.replace(phi=s.phi0) if not warm else start
+            g_start = start if warm else (init or paper).replace(phi=s.phi0 if init is None else init.phi)
             if g_start.switch == "sign":  # φ is unused by the sign law: start the layer at phi0
                 g_start = g_start.replace(phi=s.phi0)
             theta = _feasible_start(obj, space.theta(g_start.replace(branch=branch)), say)
             if n_cem:
                 # a warm start searches near the row before (CEM spread 0.3 instead of 1 in log space)
                 theta, _ = cem(obj, theta, None, n_cem, population=s.population, seed=s.seed + ci, log=tagged,
-                               progress=progress, sigma0=0.3 if warm else 1.0)
+                               progress=progress, sigma0=0.3 if warm else 1.0, resample=resample)
             if method != "cem":
                 if surrogate:  # append log(k4/φ) at φ = phi0 (θ[n − 1] is log k4 in both spaces)
                     theta = np.append(theta, theta[n_law - 1] - np.log(s.phi0))
                 theta, _ = descend(d_obj, theta, iters - n_cem, method=descent, lr=s.lr, estimator=s.estimator,
                                    grad_mode=s.grad_mode, smoothing=Smoothing(seed=s.seed + ci), growth=grow,
-                                   validate=validate, log=tagged, progress=progress, it0=n_cem)
+                                   validate=validate, log=tagged, progress=progress, it0=n_cem, resample=resample)
                 theta = np.asarray(theta)[:n_law]
             g = space.gains(np.asarray(theta, np.float64), s.phi0, law)
             g = eh.Gains(**{k: float(getattr(g, k)) for k in ("k0", "k1", "k2", "k3", "k4", "phi")}, switch=law,
@@ -307,20 +350,33 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             start = g
             m_train = eh.simulate_batch(g, train, eval_cfg).metrics
             J_train = obj.from_metrics(m_train)  # the exported row's own law (not the surrogate's)
-            train_rate = float(np.mean(np.asarray(m_train.u_tv, np.float64)) / s.segment_length)
-            metrics = {"train": {**_summary(m_train, s.segment_length), "objective": float(J_train)},
+            m_rate, m_cost = m_train, m_train
+            if obj.n_budget:  # the drawn plants (first draw) and the nominal budget batch apart
+                m_cost = jax.tree_util.tree_map(lambda a: a[: -obj.n_budget], m_train)
+                m_rate = jax.tree_util.tree_map(lambda a: a[-obj.n_budget:], m_train)
+            train_rate = float(np.mean(np.asarray(m_rate.u_tv, np.float64)) / s.segment_length)
+            metrics = {"train": {**_summary(m_cost, s.segment_length), "objective": float(J_train),
+                                 "budget_rate_per_s": train_rate},
                        "heldout": results[name][1]}
             rows.append(row_from_gains(g, {**cond, "chattering_budget": None if not np.isfinite(budget) else budget},
                                        metrics, plant, theta=np.asarray(theta).tolist(), space=space.kind))
+            if spec is not None:
+                on_drawn[name] = failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
+                metrics["drawn_plants"] = on_drawn[name]
             r, p = results[name][1], results["paper placed (sign)"][1]
             say(f"  {tag} A/s ({law}): train {train_rate:.3f} A/s; held-out mean {1e3 * r['rms_mean']:.4f} mm "
                 f"(p95 {1e3 * r['rms_p95']:.4f}, {r['n_diverged']} diverged) at {r['u_tv_per_s_mean']:.3f} A/s; "
                 f"paper {1e3 * p['rms_mean']:.3f} mm -> {p['rms_mean'] / r['rms_mean']:.1f}x lower "
                 f"({time.perf_counter() - t_row:.0f} s)")
+            if spec is not None:
+                d = on_drawn[name]
+                say(f"  on {d['n']} drawn plants (hard friction, noise, disturbance, 1e-5 s): mean "
+                    f"{d['rms_mean_mm']:.4f} mm, p99 {d['rms_p99_mm']:.3f} mm, {100 * d['failure_rate']:.1f} % fail")
         validation.append({"condition": ci, "M": cond["M"], "heldout_M": ho_M.tolist(),
                            "results": {k: v[1] for k, v in results.items()},
                            "per_scenario_rms": {k: np.asarray(v[0].rms_error).tolist() for k, v in results.items()},
-                           "heldout": {k: held_info[k] for k in ("axis", "M", "segment")}})
+                           "heldout": {k: held_info[k] for k in ("axis", "M", "segment")},
+                           **({"drawn_plants": on_drawn} if spec is not None else {})})
         runs.append((held, held_info, contenders))
     log_f.close()
 
@@ -335,6 +391,10 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
                     "T_s": s.heldout_T,
                     "segments": s.heldout_segments, "seed": s.seed},
         "u_max": s.u_max,
+        **({"uncertainty": {"spec": s.uncertainty, "digest": spec.digest, "tables": json.loads(spec.source),
+                            "plants_per_step": s.plants, "val_plants": s.val_plants,
+                            "heldout_plants": s.heldout_plants, "objective": s.objective,
+                            "cvar_alpha": s.cvar_alpha}} if spec is not None else {}),
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()
                      if k not in ("weights", "budgets")},
         "chattering_budgets": [_budget_label(b) for b in s.budgets],
@@ -374,6 +434,15 @@ def _validation_md(validation, delay: int = 0, plant: str = "paper") -> str:
         if p["rms_mean"] and tuned:
             lines += [""] + [f"Paper design mean ÷ {k}: **{p['rms_mean'] / r['rms_mean']:.1f}×**." for k, r in
                              tuned.items()] + [""]
+        if "drawn_plants" in v:
+            d0 = next(iter(v["drawn_plants"].values()))
+            lines += ["", f"### On {d0['n']} plants drawn from the uncertainty spec (held-out stream)", "",
+                      "Each a fresh draw of plant, friction, disturbance and sensor noise on a held-out Chen segment, "
+                      "1 s, hard friction, 1e-5 s RK4, the nominal model in the controller. A run fails if it "
+                      f"diverges or its RMS error exceeds {d0['failure_rms_mm']:g} mm.", "",
+                      "| gains | mean [mm] | p99 [mm] | worst [mm] | failed |", "|---|---|---|---|---|"]
+            lines += [f"| {k} | {d['rms_mean_mm']:.4f} | {d['rms_p99_mm']:.3f} | {d['rms_max_mm']:.3f} | "
+                      f"{d['n_failed']}/{d['n']} ({100 * d['failure_rate']:.1f} %) |" for k, d in v["drawn_plants"].items()]
     return "\n".join(lines) + "\n"
 
 

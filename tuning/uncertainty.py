@@ -7,7 +7,9 @@ A spec file (the default is built in: ``ehajax/configs/uncertainty.toml``, by na
     [digital]     rate_hz, delay (controller samples), u_max [A] (or false), dt [s], friction,
                   plant ("paper" or "physical": the plant model the samples run on)
     [failure]     rms_mm: a sample fails if it diverges or its RMS error exceeds this
-    [plant]       m, ks, bd, alpha, beta, gamma, Ps, an, bn, cn, M
+    [plant]       m, ks, bd, alpha, beta, gamma, Ps, an, bn, cn, M, and bulk: the effective bulk
+                  modulus over the volume, βe/Vt, relative to the paper's (nominal 1), a factor on
+                  α, β and γ together (all three are ∝ βe/Vt, eq 6)
     [friction]    Fc, Fs, vs
     [disturbance] step [N], step_time [s], sine [N], freq [Hz], phase [rad]
     [noise]       x1 [m], x2 [m/s], x3 [Pa], x4 [m]: standard deviation per controller sample
@@ -43,7 +45,8 @@ __all__ = ["Quantity", "Digital", "UncertaintySpec", "load_spec", "spec_from_dic
 METHODS = ("lhs", "random")
 DISTS = ("uniform", "normal", "lognormal")
 _NOMINAL = {
-    "plant": {k: getattr(eh.PlantParams(), k) for k in ("m", "ks", "bd", "alpha", "beta", "gamma", "Ps", "an", "bn", "cn", "M")},
+    "plant": {**{k: getattr(eh.PlantParams(), k) for k in ("m", "ks", "bd", "alpha", "beta", "gamma", "Ps", "an", "bn", "cn",
+                                                             "M")}, "bulk": 1.0},
     "friction": {k: getattr(eh.FrictionParams(), k) for k in ("Fc", "Fs", "vs")},
     "disturbance": dict.fromkeys(("step", "step_time", "sine", "freq", "phase")),
     "noise": dict.fromkeys(("x1", "x2", "x3", "x4")),
@@ -51,7 +54,7 @@ _NOMINAL = {
 _DEFAULT = {"disturbance": {"step": 0.0, "step_time": 0.0, "sine": 0.0, "freq": 1.0, "phase": 0.0},
             "noise": dict.fromkeys(("x1", "x2", "x3", "x4"), 0.0)}
 # Domain of each value: (lower bound, strict?).  Anything else may take any finite value.
-_DOMAIN = {**{f"plant.{k}": (0.0, True) for k in ("m", "alpha", "gamma", "Ps", "an", "bn", "cn")},
+_DOMAIN = {**{f"plant.{k}": (0.0, True) for k in ("m", "alpha", "gamma", "Ps", "an", "bn", "cn", "bulk")},
            **{f"plant.{k}": (0.0, False) for k in ("ks", "bd", "beta")},
            "friction.Fc": (0.0, False), "friction.Fs": (0.0, False), "friction.vs": (0.0, True),
            "disturbance.step_time": (0.0, False), "disturbance.freq": (0.0, False),
@@ -139,15 +142,18 @@ class UncertaintySpec:
     def value(self, name: str) -> Quantity:
         return next(q for q in self.quantities if q.name == name)
 
-    def sample(self, n: int, seed: int) -> dict[str, np.ndarray]:
+    def sample(self, n: int, seed: int, stream: tuple = ()) -> dict[str, np.ndarray]:
         """``n`` draws of every quantity (name → array (n,)), reproducible from ``seed``.
 
-        Static friction below Coulomb friction in a draw is raised to it (Fs ≥ Fc).  A draw
-        outside a value's domain (a negative mass, say) raises ``ValueError``.
+        ``stream`` (integers) picks another independent stream of the same seed: ``eha sweep``
+        draws from ``()``, robust tuning from ``(stream id, step)`` (:mod:`tuning.robust`), so
+        no training plant is ever a sweep sample.  Static friction below Coulomb friction in a
+        draw is raised to it (Fs ≥ Fc).  A draw outside a value's domain (a negative mass, say)
+        raises ``ValueError``.
         """
         if int(n) < 1:
             raise ValueError(f"need at least 1 sample, got {n}")
-        u = unit_samples(int(n), len(self.uncertain), seed, self.method)
+        u = unit_samples(int(n), len(self.uncertain), seed, self.method, stream)
         cols = dict(zip(self.uncertain, u.T))
         out = {q.name: q.ppf(cols[q.name]) if q.dist else np.full(int(n), q.a) for q in self.quantities}
         out["friction.Fs"] = np.maximum(out["friction.Fs"], out["friction.Fc"])
@@ -161,12 +167,13 @@ class UncertaintySpec:
         return out
 
 
-def unit_samples(n: int, d: int, seed: int, method: str = "lhs") -> np.ndarray:
+def unit_samples(n: int, d: int, seed: int, method: str = "lhs", stream: tuple = ()) -> np.ndarray:
     """(n, d) points in (0, 1)^d: independent uniforms, or a Latin hypercube (each dimension's
-    n equal strata hit exactly once, jittered inside the stratum)."""
+    n equal strata hit exactly once, jittered inside the stratum).  ``stream``: extra integers
+    of the seed sequence, for independent streams of one seed."""
     if method not in METHODS:
         raise ValueError(f"sampling method must be one of {METHODS}, got {method!r}")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E])  )
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E, *map(int, stream)]))
     if method == "random":
         u = rng.random((n, d))
     else:
@@ -281,7 +288,9 @@ def load_spec(path, **changes) -> UncertaintySpec:
         raise ValueError(f"{path}: {e}") from None
 
 
-_PLANT = tuple(_NOMINAL["plant"])
+_PLANT = tuple(k for k in _NOMINAL["plant"] if k != "bulk")
+#: The coefficients of eq (6) proportional to βe/Vt, which ``plant.bulk`` scales.
+BULK_SCALED = ("alpha", "beta", "gamma")
 
 
 def scenario_fields(draws: dict, rows: np.ndarray, keys: np.ndarray, dtype=np.float32) -> dict:
@@ -293,7 +302,8 @@ def scenario_fields(draws: dict, rows: np.ndarray, keys: np.ndarray, dtype=np.fl
         keys: noise key data, shape (n, 2) uint32 (one independent stream per scenario).
     """
     col = lambda name: np.asarray(draws[name][rows], dtype)  # noqa: E731
-    plant = {k: col(f"plant.{k}") for k in _PLANT}
+    bulk = np.asarray(draws["plant.bulk"][rows], np.float64)
+    plant = {k: np.asarray(draws[f"plant.{k}"][rows] * (bulk if k in BULK_SCALED else 1.0), dtype) for k in _PLANT}
     disturbance = None
     if any(np.any(draws[f"disturbance.{k}"] != 0) for k in ("step", "sine")):
         disturbance = eh.Disturbance(**{k: col(f"disturbance.{k}") for k in _NOMINAL["disturbance"]})

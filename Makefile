@@ -1,5 +1,5 @@
-# make run  : create .venv if missing, install, run the main job: reproduce the paper, tune, validate, sweep
-#             (on the paper plant and on the physical one)
+# make run  : create .venv if missing, install, run the main job: reproduce the paper, tune (nominal, with the
+#             delay, robust), validate, sweep (on the paper plant and on the physical one)
 # make test : create .venv if missing, install, run the tests
 PYTHON ?= python3
 VENV := .venv
@@ -9,7 +9,10 @@ STAMP := $(VENV)/.installed
 .PHONY: run test install clean
 
 SWEPT := results/tuned/gains.json results/tuned/gains.json\#2 results/tuned_delay1/gains.json \
-	results/tuned_delay1/gains.json\#2 paper
+	results/tuned_delay1/gains.json\#2 results/tuned_robust/gains.json paper
+# the physical plant: the tables tuned with the sweep's one-sample delay, the robust one, the paper design
+SWEPT_PHYSICAL := results/tuned_delay1/gains.json results/tuned_delay1/gains.json\#2 \
+	results/tuned_robust/gains.json paper
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,10 +28,12 @@ run: $(STAMP)
 	$(BIN)/eha reproduce --out results/paper
 	$(BIN)/eha tune --out results/tuned
 	$(BIN)/eha tune --delay 1 --out results/tuned_delay1
+	# robust: the 0.5 A/s row tuned on plants drawn from the built-in spec (its delay, rate, limit)
+	$(BIN)/eha tune --uncertainty uncertainty --chattering-budgets 0.5 --out results/tuned_robust
 	# gains.json#2 is the 0.5 A/s row: rows run from the loosest budget (inf = sign law, 2, 0.5, 0.1)
-	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --out results/sweep --fresh
-	# the same tables on the same samples, on the physical plant (two chambers, cavitation, end stops)
-	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --plant physical \
+	$(BIN)/eha sweep --gains $(SWEPT) --samples 2000 --sensitivity-samples 128 --out results/sweep --fresh
+	# the same samples on the physical plant (two chambers, cavitation, end stops)
+	$(BIN)/eha sweep --gains $(SWEPT_PHYSICAL) --samples 2000 --plant physical \
 		--sensitivity-samples 0 --out results/sweep_physical --fresh
 
 test: $(STAMP)

@@ -252,7 +252,7 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--plant", choices=("paper", "physical"),
                    help="plant model of the runs (default: the spec's [digital] plant, else paper)")
     w.add_argument("--out", default="results/sweep", help="output folder (default results/sweep)")
-    w.add_argument("--chunk", type=int, help="samples per chunk (default: sized to memory, at most 512)")
+    w.add_argument("--chunk", type=int, help="samples per chunk (default: sized to memory, at most 2048)")
     w.add_argument("--sensitivity-samples", type=int, default=256, metavar="K",
                    help="gain sensitivities for the first K samples (10 extra runs each; 0 = none; default 256)")
     w.add_argument("--sensitivity-step", type=float, default=0.05, metavar="H",

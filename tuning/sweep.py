@@ -96,7 +96,9 @@ class SweepSettings:
     samples: int = 1000
     seed: int = 0
     chunk: int | None = None
-    max_chunk: int = 512
+    # 2048, not 512: one table, 2000 samples, this 2-core CPU: 260 against 183 trajectory-s per wall-s
+    # (1.42x) for a peak resident memory of 451 against 442 MB.
+    max_chunk: int = 2048
     memory_fraction: float = 0.25
     sensitivity_samples: int = 256
     sensitivity_step: float = 0.05

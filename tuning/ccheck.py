@@ -194,16 +194,19 @@ def verify(spec: CSpec, scenario: eh.Scenario, n: int = 10_000, T: float = 1.0, 
     tol = TOLERANCE[spec.precision]
     keys = ("u", "s") if spec.precision == "double" else ("u_amp", "s_amp")
     ok = True
-    for what, sp in (("law (24), no current limit", spec.replace(u_max=None)), ("law (24) as exported", spec)):
-        if what.endswith("exported") and spec.u_max is None:
-            continue
-        m = law_mismatch(Compiled.of(sp), sp, n)
+    exported = Compiled.of(spec)
+    checks = [("law (24) as exported", spec, exported)]
+    if spec.u_max is not None:  # the limit hides the law wherever it clips: compare it unclipped too
+        free = spec.replace(u_max=None)
+        checks.insert(0, ("law (24), no current limit", free, Compiled.of(free)))
+    for what, sp, lib in checks:
+        m = law_mismatch(lib, sp, n)
         good = all(m[k] <= tol for k in keys)
         ok &= good
         say(f"{what}: {n} random inputs, largest relative difference u {m[keys[0]]:.2e}, s {m[keys[1]]:.2e} "
             f"({'per sample' if spec.precision == 'double' else 'of the amplitude'}; tolerance {tol:g}) "
             f"{'ok' if good else 'FAIL'}")
-    loop = closed_loop(Compiled.of(spec), spec, scenario, T)
+    loop = closed_loop(exported, spec, scenario, T)
     good = loop["rel_diff"] <= LOOP_TOLERANCE
     ok &= good
     say(f"closed loop, {loop['samples']} samples: RMS {loop['rms_c'] * 1e3:.6f} mm with the C controller, "

@@ -244,6 +244,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         **head,
         "targets": {k: {"target": f"{op} {v:g}", "met": met[k]} for k, (op, v) in TARGETS.items()},
         "quick": quick, "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
+        "device_kind": jax.devices()[0].device_kind,
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0,
         "forward": fwd, "plants": plants, "gradient": grad, "baselines": base, "step_size": steps,
     }
@@ -253,7 +254,8 @@ def markdown(r: dict) -> str:
     lines = [
         f"# eha bench{' --quick' if r['quick'] else ''}",
         "",
-        f"{r['devices']} {r['platform']} device(s), jax {r['jax']}, ehajax {r['ehajax']}, wall {r['wall_s']:.0f} s. "
+        f"{r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}), jax {r['jax']}, ehajax {r['ehajax']}, "
+        f"wall {r['wall_s']:.0f} s. "
         "Regenerate with `eha bench`.",
         "",
         "## Targets",

@@ -243,6 +243,9 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     if spec is not None:  # drawn plants, checked under the spec's own digital setting (noise, disturbance, 1e-5 s)
         drawn_cfg = dataclasses.replace(spec.digital.sim_config(s.heldout_T), u_max=s.u_max, delay=s.delay)
         drawn = plant_batch(spec, s.heldout_plants, s.seed, "heldout", pool=s.heldout_segments, chen=chen)
+
+        def on_drawn_plants(g):
+            return failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
     for ci, cond in enumerate(_conditions(s)):
         lo, hi = cond["M"]
         resample = None
@@ -280,7 +283,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             m = eh.simulate_batch(g, held, hard_cfg).metrics
             results[name] = (m, _summary(m, s.heldout_T))
             if spec is not None:
-                on_drawn[name] = failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
+                on_drawn[name] = on_drawn_plants(g)
         contenders = {"paper placed (sign)": paper}
         start = None  # the row before, for the continuation
         for budget in sorted(s.budgets, reverse=True):
@@ -358,11 +361,10 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             metrics = {"train": {**_summary(m_cost, s.segment_length), "objective": float(J_train),
                                  "budget_rate_per_s": train_rate},
                        "heldout": results[name][1]}
+            if spec is not None:
+                on_drawn[name] = metrics["drawn_plants"] = on_drawn_plants(g)
             rows.append(row_from_gains(g, {**cond, "chattering_budget": None if not np.isfinite(budget) else budget},
                                        metrics, plant, theta=np.asarray(theta).tolist(), space=space.kind))
-            if spec is not None:
-                on_drawn[name] = failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
-                metrics["drawn_plants"] = on_drawn[name]
             r, p = results[name][1], results["paper placed (sign)"][1]
             say(f"  {tag} A/s ({law}): train {train_rate:.3f} A/s; held-out mean {1e3 * r['rms_mean']:.4f} mm "
                 f"(p95 {1e3 * r['rms_p95']:.4f}, {r['n_diverged']} diverged) at {r['u_tv_per_s_mean']:.3f} A/s; "

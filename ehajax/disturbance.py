@@ -41,7 +41,23 @@ class Disturbance:
         require(self, "step_time", lambda v: v >= 0, ">= 0")
         require(self, "freq", lambda v: v >= 0, ">= 0")
 
-    def force(self, t, M):
-        """M(t) [N] at time t [s] given the constant part M [N]."""
+    def force(self, t, M, sin=None):
+        """M(t) [N] at time t [s] given the constant part M [N]; ``sin``, if given, is the
+        sinusoid's sin(2π·freq·t + phase) already known (see :meth:`rotation`)."""
         step = jnp.where(t >= self.step_time, self.step, jnp.zeros_like(self.step))
-        return M + step + self.sine * jnp.sin(2 * jnp.pi * self.freq * t + self.phase)
+        return M + step + self.sine * (jnp.sin(self.angle(t)) if sin is None else sin)
+
+    def angle(self, t):
+        """The sinusoid's phase 2π·freq·t + phase [rad] at time t [s]."""
+        return 2 * jnp.pi * self.freq * t + self.phase
+
+    def rotation(self, dt):
+        """(cos δ, sin δ) of the sinusoid's phase advance δ = 2π·freq·dt over a step dt [s].
+
+        On a uniform time grid (sin, cos) of the phase advance by a rotation,
+        sin(θ + δ) = sin θ·cos δ + cos θ·sin δ and cos(θ + δ) = cos θ·cos δ − sin θ·sin δ:
+        six products and sums per step instead of a sine (the closed loop re-anchors it with
+        one exact sine and cosine per controller period, so rounding cannot build up).
+        """
+        d = 2 * jnp.pi * self.freq * dt
+        return jnp.cos(d), jnp.sin(d)

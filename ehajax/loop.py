@@ -82,6 +82,9 @@ class SimConfig:
             command computed at t = 0.
         plant: ``"paper"`` (the simulation plant (27), the default) or ``"physical"`` (two
             chamber pressures, reverse flow, cavitation, end stops: :mod:`ehajax.physical`).
+        unroll: plant steps per iteration of the loop over a controller period (``lax.scan``'s
+            ``unroll``; must divide ``control_every``).  Results do not depend on it; `eha
+            bench` measures its cost (1, the default, was fastest on a 2-core CPU).
     """
 
     T: float = 1.0
@@ -97,6 +100,7 @@ class SimConfig:
     pressure_margin: float = 0.9
     delay: int = 0
     plant: str = "paper"
+    unroll: int = 1
 
     def __post_init__(self):
         for name in ("T", "dt", "max_position", "max_pressure_ratio", "pressure_margin"):
@@ -107,6 +111,9 @@ class SimConfig:
             raise ValueError(f"SimConfig.control_every must be an int >= 1, got {self.control_every!r}")
         if not (isinstance(self.delay, int) and self.delay >= 0):
             raise ValueError(f"SimConfig.delay must be an int >= 0 (controller samples), got {self.delay!r}")
+        if not (isinstance(self.unroll, int) and self.unroll >= 1 and self.control_every % self.unroll == 0):
+            raise ValueError(f"SimConfig.unroll must be an int >= 1 dividing control_every={self.control_every}, "
+                             f"got {self.unroll!r}")
         if self.plant not in PLANTS:
             raise ValueError(f"SimConfig.plant must be one of {tuple(PLANTS)}, got {self.plant!r}")
         if self.friction not in FRICTION_MODES:
@@ -242,64 +249,114 @@ def _axpy(y, h, k):
     return tuple(a + h * b for a, b in zip(y, k))
 
 
-def _tracking_error(y, sc: Scenario):
-    """e = x1 − r [m] of the tuple state ``y`` (r from the Chen state, its last three entries)."""
-    return y[0] - sc.chen.scale * pick_axis(sc.axis, *y[-3:])
+def _is_physical(y):
+    """Whether the tuple state ``y`` (plant states, z0, and the Chen state or not) is the physical plant's."""
+    return len(y) in (N_PHYSICAL + 1, N_PHYSICAL + 4)
 
 
 def _load_pressure(y):
-    """x3 [Pa] of the tuple state: the paper plant's state, or P1 − P2 (10 entries: physical)."""
-    return y[2] - y[3] if len(y) == N_PHYSICAL + 4 else y[2]
+    """x3 [Pa] of the tuple state: the paper plant's state, or P1 − P2 on the physical one."""
+    return y[2] - y[3] if _is_physical(y) else y[2]
 
 
 def _measured(y):
     """(x1, x2, x3, x4), what the controller reads, of the tuple state ``y`` on either plant."""
-    return (y[0], y[1], _load_pressure(y), y[4] if len(y) == N_PHYSICAL + 4 else y[3])
+    return (y[0], y[1], _load_pressure(y), y[4] if _is_physical(y) else y[3])
 
 
-def _rates(y, u, sc: Scenario, mode: str, M=None, e_noise=None):
-    """The rates of the tuple state ``y``: the plant ((27), or the physical plant when ``y`` has
-    its 6 states), z0' = x1 − r (17), Chen (28).
+def _plant_rates(y, u, r, sc: Scenario, mode: str, M=None, e_noise=None):
+    """The rates of the tuple state ``y`` = (plant states…, z0) at reference value r [m]: the plant
+    ((27), or the physical plant when ``y`` has its 6 states plus z0) and z0' = x1 − r (17).
 
     ``M`` [N] replaces ``sc.plant.M`` (the disturbance at this instant); ``e_noise`` [m] is the
     held measurement noise of x1: the controller integrates the error it measures.
     """
-    e = _tracking_error(y, sc)
-    if len(y) == N_PHYSICAL + 4:  # the relief valves are integrated apart (_rk4)
+    e = y[0] - r
+    if _is_physical(y):  # the relief valves are integrated apart (_rk4)
         plant = physical_rates(*y[:N_PHYSICAL], u, sc.plant, sc.hydraulics, sc.friction, mode, M, relief=False)
     else:
         plant = simulation_rates(*y[:5], u, sc.plant, sc.friction, mode, M)
-    return (*plant, e if e_noise is None else e + e_noise, *chen_rates(*y[-3:], sc.chen))
+    return (*plant, e if e_noise is None else e + e_noise)
 
 
-def _disturbance(sc: Scenario, t):
-    """M(t) [N], or ``None`` (the constant ``sc.plant.M``) without a time-varying disturbance."""
-    return None if sc.disturbance is None else sc.disturbance.force(t, sc.plant.M)
+def _disturbance(sc: Scenario, t, sin=None):
+    """M(t) [N], or ``None`` (the constant ``sc.plant.M``) without a time-varying disturbance;
+    ``sin``: the sinusoid's sine at t, if known."""
+    return None if sc.disturbance is None else sc.disturbance.force(t, sc.plant.M, sin)
 
 
 def closed_loop_field(y, u, sc: Scenario, mode: str, t=0.0):
     """ẏ of the packed state ``y`` under held current u at time t [s]: shape (…, 9) for the
-    paper plant (27), (…, 10) for the physical one; z0' = x1 − r (17), Chen (28)."""
-    return jnp.stack(_rates(_unstack(y), u, sc, mode, _disturbance(sc, t)), -1)
+    paper plant (27), (…, 10) for the physical one; z0' = x1 − r (17), Chen (28).
+
+    This is the continuous closed-loop ODE.  :func:`rollout` integrates its Chen part apart,
+    once per controller period (see :func:`_chen_period`), and its plant part with r(t) from
+    the Chen state's exact derivatives (see :func:`_taylor`)."""
+    ys = _unstack(y)
+    r = sc.chen.scale * pick_axis(sc.axis, *ys[-3:])
+    rates = _plant_rates(ys[:-3], u, r, sc, mode, _disturbance(sc, t))
+    return jnp.stack((*rates, *chen_rates(*ys[-3:], sc.chen)), -1)
 
 
-def _rk4(y, u, sc, mode, dt, t, e_noise):
-    """One classical RK4 step of :func:`_rates` (the closed-loop field) from time t on the tuple state ``y``.
+#: Largest RK4 step of the Chen reference [s]: its fastest rate is about 60 /s, so the local
+#: error at this step, (60·1e-4)^5/120 ≈ 6e-14 relative, is far below float64's per-step
+#: rounding over a run; a slower controller takes several substeps per period.
+CHEN_MAX_STEP = 1e-4
+
+
+def _chen_period(X, p: ChenParams, h: float):
+    """The Chen state (tuple of 3) after one controller period of h [s]: RK4 in
+    ⌈h / CHEN_MAX_STEP⌉ equal substeps.  The reference does not depend on the plant, so it is
+    integrated once per period rather than inside every plant step (a third of the loop's
+    states, a fifth of its cost at 10 kHz)."""
+    n = max(1, int(np.ceil(h / CHEN_MAX_STEP - 1e-9)))
+    hs = h / n
+    f = lambda X: chen_rates(*X, p)  # noqa: E731
+    for _ in range(n):
+        k1 = f(X)
+        k2 = f(_axpy(X, 0.5 * hs, k1))
+        k3 = f(_axpy(X, 0.5 * hs, k2))
+        k4 = f(_axpy(X, hs, k3))
+        X = tuple(a + (hs / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(X, k1, k2, k3, k4))
+    return X
+
+
+def _taylor(ref):
+    """Coefficients of r(τ) = r + τ·ṙ + τ²/2·r̈ + τ³/6·r⃛ from ``ref`` = (r, ṙ, r̈, r⃛) at a
+    controller sample: the reference inside the period, τ ∈ [0, h].
+
+    The derivatives are exact (Lie derivatives of the Chen state), so the only error is the
+    remainder h⁴/24·|r⁗| ≈ 2e-12 m at 10 kHz (|r⁗| ≲ 5e5 m/s⁴ on the attractor at the default
+    scale), 2e-8 m at 1 kHz: below float32's resolution of r itself at 10 kHz.
+    """
+    return ref[0], ref[1], 0.5 * ref[2], ref[3] / 6.0
+
+
+def _r_at(c, tau):
+    return c[0] + tau * (c[1] + tau * (c[2] + tau * c[3]))
+
+
+def _rk4(y, u, sc, mode, dt, t, e_noise, c, tau, sin=None):
+    """One classical RK4 step of :func:`_plant_rates` from time t on the tuple state ``y`` =
+    (plant states…, z0), with r from the Taylor coefficients ``c`` at τ, τ + dt/2, τ + dt
+    (τ: time since the controller sample).  Returns the new state and r(τ + dt).
 
     The disturbance is sampled once per step, at its midpoint t + dt/2, like the held current:
     it is slow against dt (a 40 Hz sinusoid at dt = 1e-5 s is off by (ω·dt)²/24 ≈ 3e-7 of its
     amplitude), and one sine per step instead of four cut the cost of a disturbed run.
+    ``sin`` is the sinusoid's sine at that midpoint, if the caller carries it.
     """
-    M = _disturbance(sc, t + 0.5 * dt)
-    f = lambda y: _rates(y, u, sc, mode, M, e_noise)  # noqa: E731
-    k1 = f(y)
-    k2 = f(_axpy(y, 0.5 * dt, k1))
-    k3 = f(_axpy(y, 0.5 * dt, k2))
-    k4 = f(_axpy(y, dt, k3))
+    M = _disturbance(sc, t + 0.5 * dt, sin)
+    r0, rh, r1 = _r_at(c, tau), _r_at(c, tau + 0.5 * dt), _r_at(c, tau + dt)
+    f = lambda y, r: _plant_rates(y, u, r, sc, mode, M, e_noise)  # noqa: E731
+    k1 = f(y, r0)
+    k2 = f(_axpy(y, 0.5 * dt, k1), rh)
+    k3 = f(_axpy(y, 0.5 * dt, k2), rh)
+    k4 = f(_axpy(y, dt, k3), r1)
     y = tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
-    if len(y) == N_PHYSICAL + 4:  # then the physical plant's stiff relief valves, exactly (Lie splitting)
+    if _is_physical(y):  # then the physical plant's stiff relief valves, exactly (Lie splitting)
         y = (y[0], y[1], *relieve(y[0], y[2], y[3], sc.plant, sc.hydraulics, dt), *y[4:])
-    return y
+    return y, r1
 
 
 def _cast(tree, dtype):
@@ -310,17 +367,22 @@ def _cast(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
-def _controller(y, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
-    """(u, s, u_over) at the tuple state ``y``: the sampled law (24) on the measured x1..x4
-    (plus ``noise``, shape (4,)) with the controller's model, clipped to u_max, and how far the
-    command exceeded the limit [A]."""
-    ref = reference_derivatives(jnp.stack(y[-3:]), sc.axis, sc.chen)
+def _controller(y, ref, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
+    """(u, s, u_over) at the tuple state ``y`` (plant states and z0 first) and reference ``ref``
+    = (r, ṙ, r̈, r⃛): the sampled law (24) on the measured x1..x4 (plus ``noise``, shape (4,))
+    with the controller's model, clipped to u_max, and how far the command exceeded the limit [A]."""
     x = jnp.stack(_measured(y))
     x = x if noise is None else x + noise
-    u, s = control(x, y[-4], ref, sc.plant if sc.model is None else sc.model, g)
+    u, s = control(x, y[PLANTS["physical" if _is_physical(y) else "paper"]], ref,
+                   sc.plant if sc.model is None else sc.model, g)
     if cfg.u_max is None:
         return u, s, jnp.zeros_like(u)
     return jnp.clip(u, -cfg.u_max, cfg.u_max), s, jnp.maximum(jnp.abs(u) - cfg.u_max, 0.0)
+
+
+def _reference(X, sc: Scenario):
+    """(r, ṙ, r̈, r⃛) of the Chen state ``X`` (tuple of 3), shape (4,)."""
+    return reference_derivatives(jnp.stack(X), sc.axis, sc.chen)
 
 
 def _initial(sc: Scenario, cfg: SimConfig, dtype):
@@ -360,13 +422,16 @@ def _advance(y, u, scenario: Scenario, config: SimConfig, k=0):
     sc = _cast(scenario, y.dtype)
     dt = jnp.asarray(config.dt, y.dtype)
     u = jnp.asarray(u, y.dtype)
+    ys = _unstack(y)
+    c = _taylor(_reference(ys[-3:], sc))
 
-    def step(carry, _):
-        ys, k = carry
-        return (_rk4(ys, u, sc, config.friction, dt, k * dt, None), k + 1), None
+    def step(carry, i):
+        yp, k = carry
+        return (_rk4(yp, u, sc, config.friction, dt, k * dt, None, c, i * dt)[0], k + 1), None
 
-    (ys, _), _ = jax.lax.scan(step, (_unstack(y), jnp.asarray(k, jnp.int32)), None, config.control_every)
-    y = jnp.stack(ys)
+    k = jnp.asarray(k, jnp.int32)
+    (yp, _), _ = jax.lax.scan(step, (ys[:-3], k), jnp.arange(config.control_every))
+    y = jnp.stack((*yp, *_chen_period(ys[-3:], sc.chen, config.control_every * config.dt)))
     return (y, *measure(y, sc))
 
 
@@ -408,13 +473,23 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
 
     n_plant = PLANTS[cfg.plant]
     y0 = _initial(sc, cfg, dtype)
-    u0, s0, _ = _controller(_unstack(y0), sc, g, cfg)
+    ref0 = _reference(_unstack(y0)[-3:], sc)
+    u0, s0, _ = _controller(_unstack(y0), ref0, sc, g, cfg)
     limit = None if cfg.u_max is None else cfg.u_max * (1 - 1e-6)
     ps_bound = cfg.max_pressure_ratio
+    h = cfg.control_every * cfg.dt  # the controller period [s]
 
-    def plant_step(carry, _):
-        y, k, u, e_noise, acc = carry
-        y_new = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise)
+    rot = None if sc.disturbance is None else sc.disturbance.rotation(dt)
+
+    def plant_step(carry, i):
+        """RK4 step i of the period: (plant states, z0), step index k, error e [m], metrics, and
+        the disturbance sinusoid's (sin, cos) at this step's midpoint (or None)."""
+        y, k, e, acc, sc_ = carry
+        (u, e_noise, c), sincos = sc_[:3], sc_[3]
+        y_new, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
+                        None if sincos is None else sincos[0])
+        if sincos is not None:  # advance the sinusoid's phase by one step: a rotation
+            sincos = (sincos[0] * rot[0] + sincos[1] * rot[1], sincos[1] * rot[0] - sincos[0] * rot[1])
         # The sum is non-finite iff some state is; a NaN fails both bounds too.
         ok = (
             jnp.isfinite(sum(y_new))
@@ -422,40 +497,51 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
             & (jnp.abs(_load_pressure(y_new)) <= ps_bound * sc.plant.Ps)
         )
         diverged = acc.diverged | ~ok
-        y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))  # freeze: metrics stay finite
+        # Freeze the state, and the error the metrics add up, from the first step that fails.
+        y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))
+        e = jnp.where(diverged, e, y_new[0] - r)
         k = k + 1
-        acc = acc.step(k * dt, _tracking_error(y_new, sc), jnp.abs(_load_pressure(y_new)) / sc.plant.Ps,
+        acc = acc.step(k * dt, e, jnp.abs(_load_pressure(y_new)) / sc.plant.Ps,
                        cfg.pressure_margin, diverged, y_new[0], y_new[2:4] if n_plant == N_PHYSICAL else None)
-        return (y_new, k, u, e_noise, acc), None
+        return (y_new, k, e, acc, (u, e_noise, c, sincos)), None
 
     def control_step(carry, _):
-        y, k, u_prev, queue, acc = carry
+        y, X, ref, k, e, u_prev, queue, acc = carry
         noise = None if sc.noise is None else sc.noise.sample(k // cfg.control_every)
-        u, _, u_over = _controller(y, sc, g, cfg, noise)
+        u, _, u_over = _controller(y, ref, sc, g, cfg, noise)
         if cfg.delay:  # apply the oldest queued command, queue this one
             u, queue = queue[0], queue[1:] + (u,)
         e_noise = None if noise is None else noise[0]
         # u is held over the period, so its sums are taken once per sample, weighted.
         at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
         acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
-        inner = (y, k, u, e_noise, acc)
+        sincos = None
+        if sc.disturbance is not None:  # the sinusoid's phase at the first step's midpoint, exactly
+            theta = sc.disturbance.angle((k.astype(dt.dtype) + 0.5) * dt)
+            sincos = (jnp.sin(theta), jnp.cos(theta))
+        inner = (y, k, e, acc, (u, e_noise, _taylor(ref), sincos))
         if cfg.control_every == 1:
-            inner, _ = plant_step(inner, None)
+            inner, _ = plant_step(inner, jnp.zeros((), jnp.int32))
         else:
-            inner, _ = jax.lax.scan(plant_step, inner, None, cfg.control_every)
-        y, k, u, _, acc = inner
-        return (y, k, u, queue, acc), None
+            inner, _ = jax.lax.scan(plant_step, inner, jnp.arange(cfg.control_every), unroll=cfg.unroll)
+        y, k, e, acc, _ = inner
+        # The reference runs on (it does not depend on the plant) unless the run has diverged.
+        X_new = _chen_period(X, sc.chen, h)
+        X = tuple(jnp.where(acc.diverged, a, b) for a, b in zip(X, X_new))
+        ref = _reference(X, sc)
+        return (y, X, ref, k, e, u, queue, acc), None
 
     if cfg.checkpoint:
         control_step = jax.checkpoint(control_step)
 
     def record_step(carry, _):
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
-        return carry, (jnp.stack(carry[0]), carry[1])
+        return carry, (jnp.stack((*carry[0], *carry[1])), carry[3])
 
-    carry0 = (_unstack(y0), jnp.zeros((), jnp.int32), u0, (u0,) * cfg.delay,
+    ys0 = _unstack(y0)
+    carry0 = (ys0[:-3], ys0[-3:], ref0, jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
               Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL))
-    (yN, kN, uN, _, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
+    (*_, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt)
     traj = None
     if cfg.record_every:
@@ -463,7 +549,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         ys = jnp.concatenate([y0[None], ys])
         t = jnp.concatenate([jnp.zeros((1,), dtype), ks.astype(dtype) * dt])
         refs = jax.vmap(lambda y: reference_derivatives(y[-3:], sc.axis, sc.chen))(ys)
-        us, ss = jax.vmap(lambda y: _controller(_unstack(y), sc, g, cfg)[:2])(ys)
+        us, ss = jax.vmap(lambda y, ref: _controller(_unstack(y), ref, sc, g, cfg)[:2])(ys, refs)
         xs = jnp.stack(_measured(_unstack(ys)) + (ys[:, n_plant - 1],), -1)  # (x1, x2, x3, x4, x5)
         traj = Trajectory(t=t, x=xs, z0=ys[:, n_plant], ref=refs, u=us, s=ss,
                           pressures=ys[:, 2:4] if n_plant == N_PHYSICAL else None)

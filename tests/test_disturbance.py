@@ -48,3 +48,21 @@ def test_integral_action_rejects_a_step_but_not_a_sinusoid():
     assert e[t >= 2.5].mean() < 0.002 * just_after  # and integral action brings it back
     t, e = err(Disturbance(sine=300.0, freq=1.0))
     assert e[t >= 2.5].mean() > 0.5 * e[(t >= 1.0) & (t < 1.5)].mean()  # a standing oscillation
+
+
+def test_rotation_advances_the_sinusoid_in_float32():
+    """Ten steps of the rotation from its anchor (one controller period of the loop) add only
+    float32 rounding to the sine of the anchor's phase advanced exactly."""
+    d = Disturbance(sine=100.0, freq=40.0, phase=0.7)
+    d32 = Disturbance(sine=jnp.float32(100.0), freq=jnp.float32(40.0), phase=jnp.float32(0.7))
+    dt = 1e-5
+    c, s = (jnp.float32(v) for v in d32.rotation(jnp.float32(dt)))
+    t0 = 0.123
+    th = d32.angle(jnp.float32(t0))
+    sn, cs = jnp.sin(th), jnp.cos(th)
+    for i in range(1, 11):
+        sn, cs = sn * c + cs * s, cs * c - sn * s
+        # from the float32 anchor phase on, the rotation itself adds float32 rounding only
+        want = np.sin(float(th) + i * 2 * np.pi * 40.0 * dt)
+        assert abs(float(sn) - want) < 1e-6
+    assert np.asarray(d.rotation(dt)) == pytest.approx([np.cos(2 * np.pi * 40 * dt), np.sin(2 * np.pi * 40 * dt)], rel=1e-12)

@@ -342,3 +342,66 @@ def test_advance_closed_by_the_law_outside_reproduces_the_loop(plant):
         xs.append(x)
     np.testing.assert_allclose(np.stack(xs), np.asarray(tr.x[:, :4]), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.asarray(ref), np.asarray(tr.ref[-1]), rtol=1e-12)
+
+
+def _chen_rk4_numpy(X, dt, n, p):
+    """The Chen system (28) stepped n times by classical RK4 in NumPy float64."""
+    from ehajax.reference import _chen_numpy
+
+    X = np.array(X, np.float64)[None]
+    out = [X[0]]
+    for _ in range(n):
+        k1 = _chen_numpy(X, p)
+        k2 = _chen_numpy(X + 0.5 * dt * k1, p)
+        k3 = _chen_numpy(X + 0.5 * dt * k2, p)
+        k4 = _chen_numpy(X + dt * k3, p)
+        X = X + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(X[0])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("control_every", [1, 10, 100])
+def test_reference_integrated_per_period_matches_a_fine_chen_solution(control_every):
+    """The loop steps the Chen reference once per controller period (in substeps of at most
+    1e-4 s), not with every plant step: its recorded reference is the dt = 1e-5 s solution."""
+    from ehajax import ChenParams, reference_derivatives
+
+    cfg = SimConfig(T=0.02, dt=1e-5, control_every=control_every, dtype="float64", record_every=100)
+    tr = simulate(paper_placed_gains(), PAPER, cfg).trajectory
+    X = _chen_rk4_numpy(PAPER_CHEN_START, 1e-5, cfg.n_steps, ChenParams())[::100]
+    want = np.array([np.asarray(reference_derivatives(jnp.asarray(x), 0)) for x in X])
+    np.testing.assert_allclose(np.asarray(tr.ref), want, rtol=1e-9, atol=1e-12)
+
+
+def test_reference_inside_a_slow_controller_period_is_exact_to_its_taylor_remainder():
+    """Inside a 1 kHz period the plant steps see r(τ) from the sample's exact derivatives:
+    the tracking error the metrics add up matches the per-plant-step reference within the
+    Taylor remainder h⁴/24·|r⁗| (≈ 2e-8 m at h = 1e-3 s), far below the error itself."""
+    from ehajax import ChenParams, reference_derivatives
+
+    cfg = SimConfig(T=0.02, dt=1e-5, control_every=100, friction="smooth", u_max=0.01, dtype="float64",
+                    record_every=1000)
+    m = simulate(paper_placed_gains(switch="tanh", phi=1e3), PAPER, cfg).metrics
+    tr = simulate(paper_placed_gains(switch="tanh", phi=1e3), PAPER, cfg.recording(100)).trajectory
+    X = _chen_rk4_numpy(PAPER_CHEN_START, 1e-5, cfg.n_steps, ChenParams())
+    r = 0.002 * X[1:, 0]
+    # x1 at every plant step is not recorded; the error's mean square is bounded instead through
+    # the recorded samples of x1 (every 100 steps), where the Taylor remainder is largest.
+    x1 = np.asarray(tr.x[1:, 0])
+    e_samples = x1 - r[99::100]
+    assert np.sqrt(np.mean(e_samples ** 2)) == pytest.approx(float(m.rms_error), rel=0.1)
+    r_taylor = np.array([np.asarray(reference_derivatives(jnp.asarray(x), 0)) for x in X[:-1:100]])
+    tau = 1e-3
+    r_end = r_taylor[:, 0] + tau * (r_taylor[:, 1] + tau * (r_taylor[:, 2] / 2 + tau * r_taylor[:, 3] / 6))
+    gap = np.max(np.abs(r_end - r[99::100]))
+    assert gap < 5e-8  # the remainder bound of the docstring, at the period's end
+    assert gap < 1e-3 * float(m.rms_error)
+
+
+def test_unroll_does_not_change_results_and_must_divide_the_period():
+    cfg = SimConfig(T=0.005, dt=1e-5, control_every=10, friction="hard", u_max=0.01, dtype="float64")
+    a = simulate(paper_placed_gains(), PAPER, cfg).metrics
+    b = simulate(paper_placed_gains(), PAPER, SimConfig(**{**cfg.__dict__, "unroll": 5})).metrics
+    np.testing.assert_allclose(float(b.mse), float(a.mse), rtol=1e-12)
+    with pytest.raises(ValueError, match="unroll"):
+        SimConfig(control_every=10, unroll=3)

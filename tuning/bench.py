@@ -8,6 +8,8 @@ the best of a few repeats of an already compiled program.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import time
 
 import jax
@@ -25,6 +27,7 @@ __all__ = ["run_bench", "markdown"]
 DT = 1e-5
 TARGETS = {
     "ns_per_traj_step": ("<=", 5.0),
+    "sweep_ns_per_traj_step": ("<=", 8.0),
     "vs_scipy": (">=", 1000.0),
     "grad_over_forward": ("<=", 4.0),
     "grad_peak_mem_gib": ("<=", 2.0),
@@ -64,41 +67,149 @@ def _spread(sc):
     return eh.shard_batch(padded), n
 
 
-def _forward(B: int, n_steps: int, dtype: str, cfg_kw: dict, switch: str = "sign", repeats: int = 3) -> dict:
-    cfg = eh.SimConfig(T=n_steps * DT, dt=DT, dtype=dtype, **cfg_kw)
-    sc, _ = _spread(_scenarios(B, jnp.dtype(dtype)))
-    g = _placed(switch)
+def _timed(g, sc, cfg, repeats: int = 3) -> dict:
+    """Compile and time one batched run; XLA's buffer assignment (arguments + outputs +
+    temporaries, every device together) as its memory."""
+    B = int(sc.chen0.shape[0])
     t0 = time.perf_counter()
     compiled = eh.simulate_batch.lower(g, sc, cfg).compile()
     compile_s = time.perf_counter() - t0
+    ma = compiled.memory_analysis()
+    mem = sum(getattr(ma, a, 0) or 0 for a in ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes"))
     t = _best(lambda: compiled(g, sc), repeats)
     steps = B * cfg.n_steps
     return {
-        "batch": B, "dtype": dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t,
+        "batch": B, "dtype": cfg.dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t,
         "ns_per_traj_step": 1e9 * t / steps, "traj_steps_per_s": steps / t,
-        "traj_s_per_s": steps * DT / t,
+        "traj_s_per_s": steps * cfg.dt / t, "xla_mem_mib": mem / 2**20,
     }
 
 
-def forward_table(quick: bool, progress) -> list[dict]:
-    """Validation setting (10 kHz ZOH, hard friction, ±10 mA, sign law) at batch 1…4096, f32/f64."""
+def _forward(B: int, n_steps: int, dtype: str, cfg_kw: dict, switch: str = "sign", repeats: int = 3) -> dict:
+    cfg = eh.SimConfig(T=n_steps * DT, dt=DT, dtype=dtype, **cfg_kw)
+    sc, _ = _spread(_scenarios(B, jnp.dtype(dtype)))
+    return _timed(_placed(switch), sc, cfg, repeats)
+
+
+#: The bench's default scenario: the validation setting (10 kHz ZOH, hard friction, ±10 mA, sign law).
+DEFAULT = dict(control_every=10, friction="hard", u_max=0.01)
+
+
+def _steps(B: int, quick: bool) -> int:
     budget, lo, hi = (4e6, 1000, 20000) if quick else (3e7, 2000, 100000)
-    kw = dict(control_every=10, friction="hard", u_max=0.01)
+    return int(np.clip(budget / B, lo, hi)) // 10 * 10
+
+
+def forward_table(quick: bool, progress) -> list[dict]:
+    """The default scenario at batch 1…65536 in float32 (1…4096 in float64)."""
     rows = []
-    for dtype in ("float32", "float64"):
-        for B in (1, 64, 1024, 4096):
-            n = int(np.clip(budget / B, lo, hi)) // 10 * 10
-            rows.append(_forward(B, n, dtype, kw))
+    for dtype, batches in (("float32", (1, 64, 1024, 4096, 16384, 65536)), ("float64", (1, 64, 1024, 4096))):
+        for B in batches:
+            rows.append(_forward(B, _steps(B, quick), dtype, DEFAULT))
             progress(f"forward {dtype} B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
     return rows
+
+
+def duration_table(quick: bool, progress, B: int = 4096) -> list[dict]:
+    """Cost per step against simulated time T (default scenario, float32): flat if the loop has
+    no per-run overhead left to amortise and no cost that grows with T."""
+    rows = []
+    for T in (0.01, 0.03, 0.1) if quick else (0.01, 0.03, 0.1, 0.3, 1.0):
+        rows.append({"T": T, **_forward(B, int(round(T / DT)), "float32", DEFAULT)})
+        progress(f"T={T:g} s, B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
+    return rows
+
+
+def unroll_table(quick: bool, progress, B: int = 16384) -> list[dict]:
+    """Plant steps per loop iteration inside the controller period (``SimConfig.unroll``)."""
+    rows = []
+    for u in (1, 2, 5, 10):
+        rows.append({"unroll": u, **_forward(B, _steps(B, quick), "float32", {**DEFAULT, "unroll": u})})
+        progress(f"unroll {u}, B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
+    return rows
+
+
+def sweep_table(quick: bool, progress, samples: int = 2048) -> list[dict]:
+    """The sweep's own scenario (built-in spec: drawn plants, friction, disturbance, sensor
+    noise, one-sample delay; its 3 segments per sample) with and without noise and disturbance:
+    what each costs per trajectory-step."""
+    from .sweep import chunk_scenarios
+    from .uncertainty import load_spec
+
+    spec = load_spec("uncertainty")
+    samples = 512 if quick else samples
+    draws = spec.sample(samples, 0)
+    chen0 = eh.sample_segments(spec.segments, seed=0, split="sweep")
+    cfg = dataclasses.replace(spec.digital.sim_config(spec.length), T=(0.01 if quick else 0.05))
+    base = chunk_scenarios(draws, np.arange(samples), chen0, 0)
+    g = eh.paper_placed_gains()
+    rows = []
+    for name, change in (("noise + disturbance", {}), ("disturbance only", {"noise": None}),
+                         ("noise only", {"disturbance": None}), ("neither", {"noise": None, "disturbance": None})):
+        sc, _ = _spread(dataclasses.replace(base, **change))
+        rows.append({"variant": name, **_timed(g, sc, cfg)})
+        progress(f"sweep scenario, {name}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
+    return rows
+
+
+#: XLA:CPU options tried by :func:`flags_table` on top of what `eha` sets (each in a fresh
+#: process: XLA reads its flags once).
+FLAG_SETS = {
+    "as `eha` sets them": "",
+    "XLA's default vector width (256 bit)": "--xla_cpu_prefer_vector_width=256",
+    "+ fast math": "--xla_cpu_enable_fast_math=true",
+    "+ single-threaded Eigen": "--xla_cpu_multi_thread_eigen=false",
+}
+_PROBE = """
+import json, sys
+from tuning.bench import _forward, DEFAULT
+r = _forward(int(sys.argv[1]), int(sys.argv[2]), "float32", DEFAULT)
+print("RESULT " + json.dumps(r))
+"""
+
+
+def xla_cpu_flags() -> list[str]:
+    """The ``xla_cpu_*`` option names compiled into the installed jaxlib (read from its libraries)."""
+    import re
+    from pathlib import Path
+
+    import jaxlib
+
+    names = set()
+    for lib in Path(jaxlib.__file__).parent.glob("*.so"):
+        names |= set(re.findall(rb"xla_cpu_[a-z0-9_]+", lib.read_bytes()))
+    return sorted(n.decode() for n in names if not n.endswith(b"_"))
+
+
+def flags_table(quick: bool, progress, B: int = 16384) -> dict:
+    """The default scenario at batch B under each of :data:`FLAG_SETS`, one child process each."""
+    import subprocess
+    import sys
+
+    from .cli import xla_flags
+
+    names = xla_cpu_flags()
+    rows = []
+    for name, extra in FLAG_SETS.items():
+        if extra and extra[2:].split("=")[0] not in names:
+            rows.append({"flags": name, "xla_flags": extra, "missing": True})
+            progress(f"XLA flag {extra}: not in this jaxlib")
+            continue
+        flags = xla_flags(extra)  # an explicit vector width replaces the one eha would add
+        env = {**os.environ, "XLA_FLAGS": flags}
+        out = subprocess.run([sys.executable, "-c", _PROBE, str(B), str(_steps(B, quick))], env=env,
+                             capture_output=True, text=True, check=True).stdout
+        r = json.loads(next(line for line in out.splitlines() if line.startswith("RESULT "))[7:])
+        rows.append({"flags": name, "xla_flags": flags, **r})
+        progress(f"XLA flags [{flags}]: {r['ns_per_traj_step']:.1f} ns/traj-step")
+    return {"batch": B, "rows": rows, "available": names}
 
 
 def plant_table(quick: bool, progress, B: int = 1024) -> dict:
     """Forward cost of the paper plant (27) and the physical plant side by side (validation
     setting, float32, batch B), each the best of its repeats, alternating so both see the same load."""
     n = 2000 if quick else 20000
-    kw = dict(control_every=10, friction="hard", u_max=0.01)
-    rows = {p: _forward(B, n, "float32", {**kw, "plant": p}) for p in ("paper", "physical")}
+    rows = {p: _forward(B, n, "float32", {**DEFAULT, "plant": p}) for p in ("paper", "physical")}
     progress(f"plants at B={B}: paper {rows['paper']['ns_per_traj_step']:.1f}, physical "
              f"{rows['physical']['ns_per_traj_step']:.1f} ns/traj-step")
     return {"batch": B, "rows": rows,
@@ -221,6 +332,10 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
     fwd = forward_table(quick, progress)
+    duration = duration_table(quick, progress)
+    unroll = unroll_table(quick, progress)
+    flags = flags_table(quick, progress)
+    sweep = sweep_table(quick, progress)
     plants = plant_table(quick, progress)
     grad = gradient_table(quick, progress)
     base = baselines(quick, progress)
@@ -236,6 +351,8 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "grad_over_forward": grad["modes"][best_mode]["over_forward"],
         "grad_peak_mem_gib": grad["modes"][best_mode]["peak_mem_gib_1e5x256"],
         "compile_s": max(r["compile_s"] for r in fwd),
+        "best_batch": min(f32_big, key=lambda r: r["ns_per_traj_step"])["batch"],
+        "sweep_ns_per_traj_step": sweep[0]["ns_per_traj_step"],
         "physical_ns_per_traj_step": plants["rows"]["physical"]["ns_per_traj_step"],
         "physical_over_paper": plants["physical_over_paper"],
     }
@@ -246,7 +363,9 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "quick": quick, "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
         "device_kind": jax.devices()[0].device_kind,
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0,
-        "forward": fwd, "plants": plants, "gradient": grad, "baselines": base, "step_size": steps,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "forward": fwd, "duration": duration, "unroll": unroll, "flags": flags, "sweep": sweep, "plants": plants,
+        "gradient": grad, "baselines": base, "step_size": steps,
     }
 
 
@@ -265,12 +384,33 @@ def markdown(r: dict) -> str:
     ]
     for k, t in r["targets"].items():
         lines.append(f"| {k} | {r[k]:.4g} | {t['target']} | {'yes' if t['met'] else 'no'} |")
-    lines += ["", f"Best gradient mode: `{r['grad_mode']}`.", "",
+    lines += ["", f"Best gradient mode: `{r['grad_mode']}`. XLA_FLAGS: `{r.get('xla_flags', '?')}`.", "",
               "## Forward (10 kHz ZOH, hard friction, sign law, dt = 1e-5 s)", "",
-              "| dtype | batch | steps | ns / traj-step | traj-s / s | compile s |", "|---|---|---|---|---|---|"]
+              "| dtype | batch | steps | ns / traj-step | traj-s / s | XLA memory MiB | compile s |",
+              "|---|---|---|---|---|---|---|"]
     for f in r["forward"]:
         lines.append(f"| {f['dtype']} | {f['batch']} | {f['steps']} | {f['ns_per_traj_step']:.2f} | "
-                     f"{f['traj_s_per_s']:.1f} | {f['compile_s']:.2f} |")
+                     f"{f['traj_s_per_s']:.1f} | {f.get('xla_mem_mib', float('nan')):.3g} | {f['compile_s']:.2f} |")
+    if "duration" in r:
+        d = r["duration"]
+        lines += ["", f"## Simulated time (same setting, float32, batch {d[0]['batch']})", "",
+                  "| T [s] | steps | ns / traj-step |", "|---|---|---|"]
+        lines += [f"| {x['T']:g} | {x['steps']} | {x['ns_per_traj_step']:.2f} |" for x in d]
+        u = r["unroll"]
+        lines += ["", f"## Plant steps per loop iteration (`SimConfig.unroll`, same setting, batch {u[0]['batch']})", "",
+                  "| unroll | ns / traj-step | compile s |", "|---|---|---|"]
+        lines += [f"| {x['unroll']} | {x['ns_per_traj_step']:.2f} | {x['compile_s']:.2f} |" for x in u]
+        fl = r["flags"]
+        lines += ["", f"## XLA:CPU flags (same setting, batch {fl['batch']}, one process each)", "",
+                  "| flags | XLA_FLAGS | ns / traj-step |", "|---|---|---|"]
+        lines += [f"| {x['flags']} | `{x['xla_flags']}` | "
+                  + ("not in this jaxlib" if x.get("missing") else f"{x['ns_per_traj_step']:.2f}") + " |" for x in fl["rows"]]
+        lines += ["", f"{len(fl['available'])} `xla_cpu_*` options exist in this jaxlib: "
+                  + ", ".join(f"`{n}`" for n in fl["available"]) + "."]
+        sw = r["sweep"]
+        lines += ["", f"## The sweep's scenario (built-in spec, one-sample delay, {sw[0]['batch']} trajectories, "
+                  f"{sw[0]['steps']} steps, paper placed gains)", "", "| variant | ns / traj-step |", "|---|---|"]
+        lines += [f"| {x['variant']} | {x['ns_per_traj_step']:.2f} |" for x in sw]
     pl = r.get("plants")
     if pl:
         lines += ["", f"## Plants (same setting, float32, batch {pl['batch']})", "",

@@ -611,6 +611,9 @@ def _bench(a) -> int:
     name = "bench_quick" if a.quick else "bench"
     atomic_write_json(out / f"{name}.json", r)
     atomic_write_text(out / f"{name}.md", markdown(r))
+    from tuning.plots import bench_figure
+
+    bench_figure(r, out / ("scaling_quick.png" if a.quick else "scaling.png"))
     if a.json:
         atomic_write_json(a.json, r)
     print(f"ns/traj-step {r['ns_per_traj_step']:.2f}  vs_scipy {r['vs_scipy']:.0f}x  vs_numpy {r['vs_numpy']:.0f}x  "
@@ -619,18 +622,38 @@ def _bench(a) -> int:
     return 0
 
 
-def use_host_cores() -> None:
-    """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded.
+def _has_avx512() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return " avx512f" in f.read()
+    except OSError:
+        return False
 
-    Respects a device count the user already put in ``XLA_FLAGS``; has no effect once JAX has
-    initialised its backend (as inside the test process).
+
+def xla_flags(flags: str = "") -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with what :func:`use_host_cores` adds to it."""
+    import os
+
+    if "xla_force_host_platform_device_count" not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        flags = f"{flags} --xla_force_host_platform_device_count={n}"
+    if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
+        flags = f"{flags} --xla_cpu_prefer_vector_width=512"
+    return flags.strip()
+
+
+def use_host_cores() -> None:
+    """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded, and
+    on a CPU with AVX-512 let XLA use 512-bit vectors (``--xla_cpu_prefer_vector_width=512``:
+    its default is 256; `eha bench` measured the loop 1.2-1.6x faster with it on this project's
+    CI machine, the physical plant most).
+
+    Respects a device count or vector width the user already put in ``XLA_FLAGS``; has no
+    effect once JAX has initialised its backend (as inside the test process).
     """
     import os
 
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""))
 
 
 def main(argv=None) -> int:

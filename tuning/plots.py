@@ -218,3 +218,33 @@ def _rank(x, y) -> float:
 
     r = rank_correlation(x, y)
     return 0.0 if r is None else r
+
+
+def bench_figure(r: dict, path) -> None:
+    """`eha bench`'s scaling figure: cost per trajectory-step against batch size and against
+    simulated time, and XLA's memory against batch size."""
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    for dtype, marker in (("float32", "o"), ("float64", "s")):
+        rows = [f for f in r["forward"] if f["dtype"] == dtype]
+        b = [f["batch"] for f in rows]
+        ax[0].loglog(b, [f["ns_per_traj_step"] for f in rows], marker=marker, label=dtype)
+        ax[2].loglog(b, [f["xla_mem_mib"] for f in rows], marker=marker, label=dtype)
+    target = r["targets"]["ns_per_traj_step"]["target"].split()[-1]
+    ax[0].axhline(float(target), color="k", ls="--", lw=0.8, label=f"target {target} ns")
+    ax[0].set(xlabel="batch (trajectories per call)", ylabel="ns per trajectory-step",
+              title="forward cost against batch")
+    d = r["duration"]
+    ax[1].semilogx([x["T"] for x in d], [x["ns_per_traj_step"] for x in d], marker="o")
+    ax[1].set_ylim(0, 1.2 * max(x["ns_per_traj_step"] for x in d))
+    ax[1].set(xlabel="simulated time T [s]", ylabel="ns per trajectory-step",
+              title=f"against simulated time (batch {d[0]['batch']})")
+    ax[2].set(xlabel="batch (trajectories per call)", ylabel="MiB (XLA buffers)", title="memory against batch")
+    for a in ax:
+        a.grid(True, which="both", alpha=0.3)
+    ax[0].legend(fontsize=8)
+    ax[2].legend(fontsize=8)
+    fig.suptitle(f"eha bench: {r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}), "
+                 f"float32 unless marked, 10 kHz ZOH, hard friction, sign law", fontsize=10)
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=120)
+    plt.close(fig)

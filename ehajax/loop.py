@@ -371,8 +371,10 @@ def _controller(y, ref, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
     """(u, s, u_over) at the tuple state ``y`` (plant states and z0 first) and reference ``ref``
     = (r, ṙ, r̈, r⃛): the sampled law (24) on the measured x1..x4 (plus ``noise``, shape (4,))
     with the controller's model, clipped to u_max, and how far the command exceeded the limit [A]."""
-    x = jnp.stack(_measured(y))
-    x = x if noise is None else x + noise
+    # the noise is added per state before stacking: XLA then reads each measured state as one
+    # contiguous (B,) vector (a stacked (B, 4) sum was strided; one A/B run: 14.7 -> 13.2 ns in a sweep)
+    x = _measured(y) if noise is None else tuple(m + noise[i] for i, m in enumerate(_measured(y)))
+    x = jnp.stack(x)
     u, s = control(x, y[PLANTS["physical" if _is_physical(y) else "paper"]], ref,
                    sc.plant if sc.model is None else sc.model, g)
     if cfg.u_max is None:

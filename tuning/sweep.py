@@ -96,9 +96,10 @@ class SweepSettings:
     samples: int = 1000
     seed: int = 0
     chunk: int | None = None
-    # 2048, not 512: one table, 2000 samples, this 2-core CPU: 260 against 183 trajectory-s per wall-s
-    # (1.42x) for a peak resident memory of 451 against 442 MB.
-    max_chunk: int = 2048
+    # 4096 samples (12288 trajectories): `eha bench` on this 2-core CPU was fastest per
+    # trajectory-step at batch 16384 of its 1024-65536 rows (6.6 ns against 8.9 at 4096 and 8.6
+    # at 65536).  Before, 2048 against 512: 260 against 183 trajectory-s per wall-s (1.42x).
+    max_chunk: int = 4096
     memory_fraction: float = 0.25
     sensitivity_samples: int = 256
     sensitivity_step: float = 0.05
@@ -161,15 +162,32 @@ class _Runner:
         self.spec, self.sources, self.s, self.draws, self.chen0, self.mesh = spec, sources, settings, draws, chen0, mesh
         self.cfg = spec.digital.sim_config(spec.length)
         self.S = len(chen0)
+        # (trajectory-steps, seconds) of the simulator calls, apart for the first call of each
+        # batch shape (which compiles)
+        self.timing = {"first": [0, 0.0], "steady": [0, 0.0]}
+        self._shapes = set()
 
     def _sim(self, g, sc):
+        t0 = time.perf_counter()
         m = eh.simulate_batch(g, sc, self.cfg).metrics
         out = dist.to_host({k: getattr(m, k) for k in ("mse", "max_error", "diverged", "frac_u_limit",
                                                         "max_x3_over_Ps", "u_rms", "u_tv", "max_abs_x1")
                             + (("min_chamber_pressure", "max_chamber_pressure") if self.cfg.plant == "physical" else ())})
         for k in ("min_chamber_pressure", "max_chamber_pressure"):
             out.setdefault(k, np.full(np.shape(out["mse"]), np.nan))
+        B = int(sc.chen0.shape[0])
+        t = self.timing["steady" if B in self._shapes else "first"]
+        self._shapes.add(B)
+        t[0] += B * self.cfg.n_steps
+        t[1] += time.perf_counter() - t0
         return out
+
+    def ns_per_traj_step(self) -> dict:
+        """Simulator wall time per trajectory-step [ns]: over the calls that did not compile
+        ("steady", None if every call compiled) and over all of them."""
+        (n1, s1), (n2, s2) = self.timing["first"], self.timing["steady"]
+        return {"steady": 1e9 * s2 / n2 if n2 else None, "all": 1e9 * (s1 + s2) / max(n1 + n2, 1),
+                "trajectory_steps": n1 + n2}
 
     def scenarios(self, idx):
         return eh.shard_batch(chunk_scenarios(self.draws, idx, self.chen0, self.s.seed), self.mesh)
@@ -461,8 +479,12 @@ def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = F
     run = {"wall_s": wall, "compute_s": time.perf_counter() - t_run, "simulated_trajectory_s": traj_s,
            "throughput_traj_s_per_s": traj_s / max(wall, 1e-9), "chunks_run": int((~done).sum()),
            "chunks_resumed": int(done.sum()), "chunk": c, "chunk_sizing": sizing, "devices": n_dev,
-           "processes": jax.process_count(), "platform": jax.devices()[0].platform}
+           "processes": jax.process_count(), "platform": jax.devices()[0].platform,
+           "ns_per_traj_step": runner.ns_per_traj_step(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
     atomic_write_json(out / "run.json", run)
+    ns = run["ns_per_traj_step"]
     log(f"throughput: {run['throughput_traj_s_per_s']:.0f} simulated trajectory-s per wall-s "
-        f"({traj_s:.0f} traj-s in {wall:.1f} s, {n_dev} devices, {jax.process_count()} process(es))")
+        f"({traj_s:.0f} traj-s in {wall:.1f} s, {n_dev} devices, {jax.process_count()} process(es)); simulator "
+        + (f"{ns['steady']:.2f} ns per trajectory-step once compiled, " if ns["steady"] else "")
+        + f"{ns['all']:.2f} with compiling")
     return summary

@@ -125,3 +125,22 @@ def test_reproduce_writes_figures_and_table(tmp_path):
 def test_reproduce_on_the_physical_plant_says_so(tmp_path):
     assert main(["reproduce", "--out", str(tmp_path), "--T", "0.02", "--plant", "physical"]) == 0
     assert (tmp_path / "metrics.md").read_text().startswith("Physical plant")
+
+
+def test_xla_flags_add_device_count_and_keep_what_the_user_set():
+    from tuning.cli import _has_avx512, xla_flags
+
+    f = xla_flags("")
+    assert "--xla_force_host_platform_device_count=" in f
+    assert ("--xla_cpu_prefer_vector_width=512" in f) == _has_avx512()
+    mine = "--xla_force_host_platform_device_count=1 --xla_cpu_prefer_vector_width=256"
+    assert xla_flags(mine) == mine
+
+
+def test_the_flags_eha_sets_exist_in_the_installed_jaxlib():
+    # an unknown flag in XLA_FLAGS aborts the process, so the ones eha adds must be known
+    from tuning.bench import FLAG_SETS, xla_cpu_flags
+
+    names = xla_cpu_flags()
+    assert "xla_cpu_prefer_vector_width" in names
+    assert all(f[2:].split("=")[0] in names for f in FLAG_SETS.values() if f)

@@ -101,9 +101,13 @@ def _steps(B: int, quick: bool) -> int:
 
 
 def forward_table(quick: bool, progress) -> list[dict]:
-    """The default scenario at batch 1…65536 in float32 (1…4096 in float64)."""
+    """The default scenario at batch 1…65536 in float32 (1…4096 in float64); on an accelerator
+    float32 goes on to 2^20 (about 1e6) trajectories."""
+    f32 = (1, 64, 1024, 4096, 16384, 65536)
+    if jax.devices()[0].platform != "cpu":
+        f32 += (262144, 1048576)
     rows = []
-    for dtype, batches in (("float32", (1, 64, 1024, 4096, 16384, 65536)), ("float64", (1, 64, 1024, 4096))):
+    for dtype, batches in (("float32", f32), ("float64", (1, 64, 1024, 4096))):
         for B in batches:
             rows.append(_forward(B, _steps(B, quick), dtype, DEFAULT))
             progress(f"forward {dtype} B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")

@@ -8,6 +8,11 @@ derivatives are available at every controller sample without stored arrays.  The
 reads (x1, x2, x3, x4) on either plant, x3 = P1 − P2 on the physical one.
 The controller is sampled every ``control_every`` plant steps and its output held (ZOH);
 ``control_every = 1`` is the continuous-time law at the plant step.
+
+The Chen state does not depend on the plant, so it is stepped once per controller period (RK4
+in substeps of at most CHEN_MAX_STEP), and the plant's RK4 stages inside the period read r(τ)
+from the sample's exact derivatives (:func:`_taylor`): the plant step carries the plant and z0
+only.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ The reference is ``r(t) = scale · X_axis(t)`` where ``X`` solves the Chen syste
 ``Ẋ = F(X)``.  Its time derivatives are Lie derivatives of the coordinate along ``F``:
 ``ṙ = scale·F(X)``, ``r̈ = scale·DF(X)·F(X)``, ``r⃛ = scale·D(DF·F)(X)·F(X)``, computed exactly
 by nested ``jax.jvp`` from the current Chen state — never by differencing samples.  The
-closed loop integrates ``X`` with the plant, so the reference costs three extra states.
+closed loop steps ``X`` once per controller period and evaluates r between samples from these
+exact derivatives (:mod:`ehajax.loop`).
 """
 
 from __future__ import annotations

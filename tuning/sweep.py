@@ -96,9 +96,9 @@ class SweepSettings:
     samples: int = 1000
     seed: int = 0
     chunk: int | None = None
-    # 4096 samples (12288 trajectories): `eha bench` on this 2-core CPU was fastest per
-    # trajectory-step at batch 16384 of its 1024-65536 rows (6.6 ns against 8.9 at 4096 and 8.6
-    # at 65536).  Before, 2048 against 512: 260 against 183 trajectory-s per wall-s (1.42x).
+    # 4096 samples (12288 trajectories): in the flat part of `eha bench`'s cost against batch on
+    # this 2-core CPU (its best batch moved between 4096 and 65536 across runs; 1024 cost 1.2-1.6x
+    # more).  Before, 2048 against 512: 260 against 183 trajectory-s per wall-s (1.42x).
     max_chunk: int = 4096
     memory_fraction: float = 0.25
     sensitivity_samples: int = 256

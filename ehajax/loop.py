@@ -254,6 +254,16 @@ def _axpy(y, h, k):
     return tuple(a + h * b for a, b in zip(y, k))
 
 
+def _classical_rk4(f, y, h):
+    """One classical RK4 step of size h on the tuple state ``y``; ``f(y, stage)`` gives the rates
+    at the step's start (stage 0), midpoint (1) or end (2)."""
+    k1 = f(y, 0)
+    k2 = f(_axpy(y, 0.5 * h, k1), 1)
+    k3 = f(_axpy(y, 0.5 * h, k2), 1)
+    k4 = f(_axpy(y, h, k3), 2)
+    return tuple(a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+
+
 def _is_physical(y):
     """Whether the tuple state ``y`` (plant states, z0, and the Chen state or not) is the physical plant's."""
     return len(y) in (N_PHYSICAL + 1, N_PHYSICAL + 4)
@@ -315,14 +325,8 @@ def _chen_period(X, p: ChenParams, h: float):
     integrated once per period rather than inside every plant step (a third of the loop's
     states, a fifth of its cost at 10 kHz)."""
     n = max(1, int(np.ceil(h / CHEN_MAX_STEP - 1e-9)))
-    hs = h / n
-    f = lambda X: chen_rates(*X, p)  # noqa: E731
     for _ in range(n):
-        k1 = f(X)
-        k2 = f(_axpy(X, 0.5 * hs, k1))
-        k3 = f(_axpy(X, 0.5 * hs, k2))
-        k4 = f(_axpy(X, hs, k3))
-        X = tuple(a + (hs / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(X, k1, k2, k3, k4))
+        X = _classical_rk4(lambda X, _: chen_rates(*X, p), X, h / n)
     return X
 
 
@@ -353,12 +357,7 @@ def _rk4(y, u, sc, mode, dt, t, e_noise, c, tau, sin=None):
     """
     M = _disturbance(sc, t + 0.5 * dt, sin)
     r0, rh, r1 = _r_at(c, tau), _r_at(c, tau + 0.5 * dt), _r_at(c, tau + dt)
-    f = lambda y, r: _plant_rates(y, u, r, sc, mode, M, e_noise)  # noqa: E731
-    k1 = f(y, r0)
-    k2 = f(_axpy(y, 0.5 * dt, k1), rh)
-    k3 = f(_axpy(y, 0.5 * dt, k2), rh)
-    k4 = f(_axpy(y, dt, k3), r1)
-    y = tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+    y = _classical_rk4(lambda y, stage: _plant_rates(y, u, (r0, rh, r1)[stage], sc, mode, M, e_noise), y, dt)
     if _is_physical(y):  # then the physical plant's stiff relief valves, exactly (Lie splitting)
         y = (y[0], y[1], *relieve(y[0], y[2], y[3], sc.plant, sc.hydraulics, dt), *y[4:])
     return y, r1

@@ -490,8 +490,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     def plant_step(carry, i):
         """RK4 step i of the period: (plant states, z0), step index k, error e [m], metrics, and
         the disturbance sinusoid's (sin, cos) at this step's midpoint (or None)."""
-        y, k, e, acc, sc_ = carry
-        (u, e_noise, c), sincos = sc_[:3], sc_[3]
+        y, k, e, acc, (u, e_noise, c, sincos) = carry  # the last four are held over the period
         y_new, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
                         None if sincos is None else sincos[0])
         if sincos is not None:  # advance the sinusoid's phase by one step: a rotation

@@ -645,8 +645,8 @@ def xla_flags(flags: str = "") -> str:
 def use_host_cores() -> None:
     """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded, and
     on a CPU with AVX-512 let XLA use 512-bit vectors (``--xla_cpu_prefer_vector_width=512``:
-    its default is 256; `eha bench` measured the loop 1.2-1.6x faster with it on this project's
-    CI machine, the physical plant most).
+    its default is 256; on this project's CI machine the paper plant's loop ran 1.1-1.2x faster
+    with it in an A/B run, the physical plant 1.6x in one run).
 
     Respects a device count or vector width the user already put in ``XLA_FLAGS``; has no
     effect once JAX has initialised its backend (as inside the test process).

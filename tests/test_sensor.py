@@ -22,6 +22,23 @@ def test_samples_have_the_given_standard_deviations():
     assert np.abs(np.corrcoef(draws.T) - np.eye(4)).max() < 0.06  # independent states
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_samples_are_standard_normal_and_white(dtype):
+    """Kolmogorov-Smirnov against N(0, 1) (scipy), per state and over 2 keys; no correlation
+    between successive samples, nor between two scenarios' streams."""
+    from scipy import stats
+
+    draws = {k: np.stack([np.asarray(MeasurementNoise(sigma=np.ones(4, dtype), key=np.array([k, 9], np.uint32)).sample(i))
+                          for i in range(5000)]) for k in (0, 1)}
+    for d in draws.values():
+        assert d.dtype == dtype
+        for col in d.T:
+            assert stats.kstest(col, "norm").pvalue > 1e-3
+        lag1 = [np.corrcoef(col[:-1], col[1:])[0, 1] for col in d.T]
+        assert np.abs(lag1).max() < 0.06
+    assert np.abs(np.corrcoef(draws[0][:, 0], draws[1][:, 0])[0, 1]) < 0.06
+
+
 def test_bad_noise_raises():
     with pytest.raises(ValueError, match="sigma"):
         MeasurementNoise(sigma=[1.0, -1.0, 0.0, 0.0], key=[0, 0])

@@ -248,3 +248,31 @@ def test_distributed_without_a_cluster_is_a_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tuning.cli", "sweep", "--gains", "paper", "--distributed",
                         "--samples", "4", "--out", str(tmp_path)], env=e, capture_output=True, text=True)
     assert r.returncode == 2 and "--distributed found no cluster to join" in r.stderr
+
+
+def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
+    """The runner batches every table of a switch law with its sensitivity runs (gains per
+    trajectory) into one simulator call; each table's metrics and elasticities equal those of its
+    own calls with shared gains."""
+    import ehajax as eh
+    from tuning.sweep import SENS_GAINS, SweepSettings, _Runner, _scaled, per_sample
+    from tuning.uncertainty import load_spec
+
+    sp = load_spec(spec)
+    sources = resolve_gains(["results/tuned/gains.json", "results/tuned/gains.json#2", "paper"])
+    assert len({(s.gains.switch, s.gains.branch) for s in sources}) == 2  # a sign and a tanh group
+    settings = SweepSettings(samples=4, sensitivity_samples=2, sensitivity_step=0.05)
+    draws, chen0 = sp.sample(4, 0), eh.sample_segments(sp.segments, seed=0, split="sweep")
+    runner = _Runner(sp, sources, settings, draws, chen0, eh.batch_mesh())
+    assert [len(c) for c in runner.calls(2)] == [22, 11]
+    out, traj = runner.run(0, 4, 4)
+    assert traj == 3 * (4 + 10 * 2) * sp.segments
+    sim = lambda g, idx: per_sample(runner._sim(g, runner.scenarios(idx)), sp.segments, sp.length)  # noqa: E731
+    for j, src in enumerate(sources):
+        alone = sim(src.gains, np.arange(4))
+        for k in ("rms_mm", "max_err_mm", "u_tv_per_s"):
+            np.testing.assert_array_equal(out[f"t{j}_{k}"], alone[k], err_msg=k)
+        up, dn = (sim(_scaled(src.gains, "k3", f), np.arange(2))["rms_mm"] for f in (1.05, 0.95))
+        e = (np.log(up) - np.log(dn)) / (np.log1p(0.05) - np.log1p(-0.05))
+        np.testing.assert_allclose(out[f"t{j}_elasticity"][:2, SENS_GAINS.index("k3")], e, rtol=1e-4, atol=1e-6)
+        assert np.isnan(out[f"t{j}_elasticity"][2:]).all()

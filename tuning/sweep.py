@@ -34,6 +34,7 @@ import shutil
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 import ehajax as eh
@@ -155,47 +156,83 @@ def _scaled(g: eh.Gains, name: str, factor: float) -> eh.Gains:
     return g.replace(**{name: getattr(g, name) * factor})
 
 
+_GAIN_LEAVES = ("k0", "k1", "k2", "k3", "k4", "phi")
+
+
+def stack_gains(parts) -> eh.Gains:
+    """One Gains with a value per trajectory from ``[(gains, n), ...]``: n trajectories of each,
+    in order.  Every part must share the static fields (``switch``, ``branch``)."""
+    first = parts[0][0]
+    if any((g.switch, g.branch) != (first.switch, first.branch) for g, _ in parts):
+        raise ValueError("stack_gains: the parts differ in switch or branch (static fields)")
+    return first.replace(**{k: np.concatenate([np.full(n, getattr(g, k), np.float64) for g, n in parts])
+                            for k in _GAIN_LEAVES})
+
+
 class _Runner:
-    """Runs one chunk of samples for every gain table on the devices of every process."""
+    """Runs one chunk of samples for every gain table on the devices of every process.
+
+    The chunk's base runs and its sensitivity runs, for every table that shares a switch law,
+    go to the simulator as one batch with gains per trajectory: the sensitivity runs alone are
+    small batches (384 trajectories for 128 samples), which cost 1.8x more per trajectory-step
+    than 6000 (32.7 against 18.0 ns in one A/B run, float32, 2 devices), while gains per
+    trajectory cost 3 % more than shared ones (18.6 against 18.0).
+    """
 
     def __init__(self, spec, sources, settings, draws, chen0, mesh):
         self.spec, self.sources, self.s, self.draws, self.chen0, self.mesh = spec, sources, settings, draws, chen0, mesh
         self.cfg = spec.digital.sim_config(spec.length)
         self.S = len(chen0)
-        # (trajectory-steps, seconds) of the simulator calls, apart for the first call of each
-        # batch shape (which compiles)
-        self.timing = {"first": [0, 0.0], "steady": [0, 0.0]}
-        self._shapes = set()
+        self.timing = {"steps": 0, "run_s": 0.0, "compile_s": 0.0}
+        self._compiled = {}
 
     def _sim(self, g, sc):
+        """Metrics of one batch on the host.  Compiling is timed apart from running: each batch
+        shape is compiled once, ahead of its first run."""
+        key = jax.tree_util.tree_structure((g, sc)), tuple(np.shape(a) for a in jax.tree_util.tree_leaves((g, sc)))
+        if key not in self._compiled:
+            t0 = time.perf_counter()
+            self._compiled[key] = eh.simulate_batch.lower(g, sc, self.cfg).compile()
+            self.timing["compile_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        m = eh.simulate_batch(g, sc, self.cfg).metrics
+        m = self._compiled[key](g, sc).metrics
         out = dist.to_host({k: getattr(m, k) for k in ("mse", "max_error", "diverged", "frac_u_limit",
                                                         "max_x3_over_Ps", "u_rms", "u_tv", "max_abs_x1")
                             + (("min_chamber_pressure", "max_chamber_pressure") if self.cfg.plant == "physical" else ())})
         for k in ("min_chamber_pressure", "max_chamber_pressure"):
             out.setdefault(k, np.full(np.shape(out["mse"]), np.nan))
-        B = int(sc.chen0.shape[0])
-        t = self.timing["steady" if B in self._shapes else "first"]
-        self._shapes.add(B)
-        t[0] += B * self.cfg.n_steps
-        t[1] += time.perf_counter() - t0
+        self.timing["steps"] += int(sc.chen0.shape[0]) * self.cfg.n_steps
+        self.timing["run_s"] += time.perf_counter() - t0
         return out
 
     def ns_per_traj_step(self) -> dict:
-        """Simulator wall time per trajectory-step [ns]: over the calls that did not compile
-        ("steady", None if every call compiled) and over all of them."""
-        (n1, s1), (n2, s2) = self.timing["first"], self.timing["steady"]
-        return {"steady": 1e9 * s2 / n2 if n2 else None, "all": 1e9 * (s1 + s2) / max(n1 + n2, 1),
-                "trajectory_steps": n1 + n2}
+        """Simulator wall time per trajectory-step [ns], running only and with compiling, and
+        the seconds spent compiling."""
+        n, run, comp = self.timing["steps"], self.timing["run_s"], self.timing["compile_s"]
+        return {"run": 1e9 * run / n if n else None, "with_compile": 1e9 * (run + comp) / n if n else None,
+                "compile_s": comp, "trajectory_steps": n}
 
     def scenarios(self, idx):
         return eh.shard_batch(chunk_scenarios(self.draws, idx, self.chen0, self.s.seed), self.mesh)
 
+    def calls(self, n_sens: int) -> list[list[tuple]]:
+        """The jobs of a chunk, grouped into simulator calls: ``(table, gain scaled or None,
+        factor, gains)``; one call per switch law and branch."""
+        h = self.s.sensitivity_step
+        groups = {}
+        for j, src in enumerate(self.sources):
+            jobs = [(j, None, 1.0, src.gains)]
+            if n_sens:
+                jobs += [(j, name, f, _scaled(src.gains, name, f)) for name in SENS_GAINS for f in (1 + h, 1 - h)]
+            groups.setdefault((src.gains.switch, src.gains.branch), []).extend(jobs)
+        return list(groups.values())
+
     def bytes_per_trajectory(self, c: int) -> float:
-        """XLA's buffer assignment (arguments + outputs + temporaries) per trajectory at chunk c."""
+        """XLA's buffer assignment (arguments + outputs + temporaries) per trajectory at chunk c,
+        gains per trajectory."""
         sc = self.scenarios(np.zeros(c, int))
-        mem = eh.simulate_batch.lower(self.sources[0].gains, sc, self.cfg).compile().memory_analysis()
+        g = eh.shard_batch(stack_gains([(self.sources[0].gains, c * self.S)]), self.mesh)
+        mem = eh.simulate_batch.lower(g, sc, self.cfg).compile().memory_analysis()
         total = sum(getattr(mem, a, 0) or 0 for a in ("argument_size_in_bytes", "output_size_in_bytes",
                                                        "temp_size_in_bytes"))
         return total / (c * self.S)
@@ -203,29 +240,33 @@ class _Runner:
     def run(self, lo: int, hi: int, c: int) -> tuple[dict, int]:
         """Samples lo..hi−1, padded to c by repeating the last one.  Returns arrays per table and
         how many (unpadded) trajectories were simulated."""
+        S, n = self.S, hi - lo
         idx = np.arange(lo, lo + c).clip(max=hi - 1)
-        sc = self.scenarios(idx)
-        n, out, traj = hi - lo, {}, 0
         n_sens = int(np.clip(self.s.sensitivity_samples - lo, 0, n))
-        if n_sens:  # only the first n_sens samples, padded to a multiple of the devices
-            n_dev = self.mesh.size
-            sc_sens = self.scenarios(np.arange(lo, lo + -(-n_sens // n_dev) * n_dev).clip(max=lo + n_sens - 1))
-        for j, src in enumerate(self.sources):
-            base = per_sample(self._sim(src.gains, sc), self.S, self.spec.length)
-            traj += n * self.S
+        # only the first n_sens samples, padded to a multiple of the devices
+        idx_sens = np.arange(lo, lo + -(-n_sens // self.mesh.size) * self.mesh.size).clip(max=lo + n_sens - 1)
+        res = {}
+        for jobs in self.calls(n_sens):
+            parts = [idx if name is None else idx_sens for _, name, _, _ in jobs]
+            gains = eh.shard_batch(stack_gains([(g, len(p) * S) for (*_, g), p in zip(jobs, parts)]), self.mesh)
+            m = self._sim(gains, self.scenarios(np.concatenate(parts)))
+            at = 0
+            for (j, name, f, _), p in zip(jobs, parts):
+                res[j, name, f] = per_sample({k: v[at:at + len(p) * S] for k, v in m.items()}, S, self.spec.length)
+                at += len(p) * S
+        out, traj, h = {}, 0, self.s.sensitivity_step
+        for j in range(len(self.sources)):
+            base = res[j, None, 1.0]
+            traj += n * S
             for k in SAMPLE_METRICS:
                 out[f"t{j}_{k}"] = base[k][:n]
             el = np.full((n, len(SENS_GAINS)), np.nan)
-            if n_sens:
-                h = self.s.sensitivity_step
-                for i, name in enumerate(SENS_GAINS):
-                    up, dn = (per_sample(self._sim(_scaled(src.gains, name, f), sc_sens), self.S, self.spec.length)
-                              for f in (1 + h, 1 - h))
-                    traj += 2 * n_sens * self.S
-                    up, dn = ({k: v[:n_sens] for k, v in r.items()} for r in (up, dn))
-                    ok = ~(base["diverged"][:n_sens] | up["diverged"] | dn["diverged"])
-                    e = (np.log(up["rms_mm"]) - np.log(dn["rms_mm"])) / (np.log1p(h) - np.log1p(-h))
-                    el[:n_sens, i] = np.where(ok, e, np.nan)
+            for i, name in enumerate(SENS_GAINS if n_sens else ()):
+                up, dn = ({k: v[:n_sens] for k, v in res[j, name, f].items()} for f in (1 + h, 1 - h))
+                traj += 2 * n_sens * S
+                ok = ~(base["diverged"][:n_sens] | up["diverged"] | dn["diverged"])
+                e = (np.log(up["rms_mm"]) - np.log(dn["rms_mm"])) / (np.log1p(h) - np.log1p(-h))
+                el[:n_sens, i] = np.where(ok, e, np.nan)
             out[f"t{j}_elasticity"] = el
         return out, traj
 
@@ -252,11 +293,10 @@ def _manifest(spec, sources, s: SweepSettings, c: int) -> dict:
 
 def _chunk_size(runner, s: SweepSettings, n_dev: int) -> tuple[int, dict]:
     """Samples per chunk: ``--chunk``, else what fits ``memory_fraction`` of a device's memory
-    (host RAM shared by the local devices on a CPU), capped at ``max_chunk``; a multiple of
-    the device count."""
+    (host RAM shared by the local devices on a CPU) in one simulator call, capped at
+    ``max_chunk``; a multiple of the device count."""
     if s.chunk is not None:
         return max(n_dev, s.chunk // n_dev * n_dev), {"source": "--chunk"}
-    import jax
 
     stats = jax.local_devices()[0].memory_stats() or {}
     if "bytes_limit" in stats:
@@ -266,7 +306,9 @@ def _chunk_size(runner, s: SweepSettings, n_dev: int) -> tuple[int, dict]:
     budget *= s.memory_fraction
     probe = max(n_dev, 64 // n_dev * n_dev)
     per = runner.bytes_per_trajectory(probe)
-    fit = int(budget // (per * runner.S))
+    # one call holds every table of a switch law, and their sensitivity runs
+    tables = max(len(jobs) for jobs in runner.calls(0))
+    fit = int(budget // (per * runner.S * tables)) - 2 * len(SENS_GAINS) * s.sensitivity_samples
     c = max(n_dev, min(s.max_chunk, s.samples, fit) // n_dev * n_dev)
     return c, {"source": "memory", "bytes_per_trajectory": per, "budget_bytes": budget, "fits_samples": fit}
 
@@ -411,7 +453,6 @@ def _markdown(summary: dict) -> str:
 def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = False, progress: bool = True,
               log=print) -> dict | None:
     """Run (or resume) a sweep into ``out``; returns the summary on process 0, None elsewhere."""
-    import jax
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -485,6 +526,6 @@ def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = F
     ns = run["ns_per_traj_step"]
     log(f"throughput: {run['throughput_traj_s_per_s']:.0f} simulated trajectory-s per wall-s "
         f"({traj_s:.0f} traj-s in {wall:.1f} s, {n_dev} devices, {jax.process_count()} process(es)); simulator "
-        + (f"{ns['steady']:.2f} ns per trajectory-step once compiled, " if ns["steady"] else "")
-        + f"{ns['all']:.2f} with compiling")
+        + (f"{ns['run']:.2f} ns per trajectory-step running, {ns['with_compile']:.2f} with compiling "
+           f"({ns['compile_s']:.1f} s)" if ns["run"] else "not run (every chunk resumed)"))
     return summary

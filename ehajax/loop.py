@@ -578,8 +578,42 @@ def batch_in_axes(tree, vector_fields=("chen0", "x0", "sigma", "key")):
     return jax.tree_util.tree_map_with_path(axis, tree)
 
 
+def batch_size(tree) -> int:
+    """The batch size of a pytree's batched leaves (by :func:`batch_in_axes`); ``ValueError``
+    unless they agree."""
+    # walk the tree and its axes together (zipping two leaf lists misaligns where a field is None)
+    sizes = set()
+    jax.tree_util.tree_map(lambda leaf, ax: ax == 0 and sizes.add(np.shape(leaf)[0]), tree, batch_in_axes(tree),
+                           is_leaf=lambda a: a is None)
+    if len(sizes) != 1:
+        raise ValueError(f"expected one batch size on the batched leaves, got {sorted(sizes)}")
+    return sizes.pop()
+
+
+def pad_batch(tree, multiple: int):
+    """Pad the batch axis to a multiple of ``multiple`` by repeating the last scenario.
+
+    Returns ``(padded, n)`` with ``n`` the original batch size; drop rows ``n:`` of the outputs.
+    """
+    n = batch_size(tree)
+    extra = -n % multiple
+
+    def pad(leaf, ax):
+        if ax is None or extra == 0:
+            return leaf
+        leaf = jnp.asarray(leaf)
+        return jnp.concatenate([leaf, jnp.repeat(leaf[-1:], extra, axis=0)])
+
+    return jax.tree_util.tree_map(pad, tree, batch_in_axes(tree), is_leaf=lambda a: a is None), n
+
+
 def _batched(gains, scenarios, config):
-    return jax.vmap(rollout, in_axes=(batch_in_axes(gains), batch_in_axes(scenarios), None))(gains, scenarios, config)
+    # XLA:CPU ran the loop 1.6-2.3x slower per trajectory-step on an odd batch than on its even
+    # neighbours (B = 1025, 2049, 2051, 2053, 4095, 4097; one device, the same HLO): the batch
+    # is padded to an even count per device by repeating the last scenario, and the copies dropped.
+    (gains, scenarios), n = pad_batch((gains, scenarios), 2 * jax.device_count())
+    out = jax.vmap(rollout, in_axes=(batch_in_axes(gains), batch_in_axes(scenarios), None))(gains, scenarios, config)
+    return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
 simulate_batch = jax.jit(_batched, static_argnames="config")

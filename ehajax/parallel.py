@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .loop import batch_in_axes
+from .loop import batch_in_axes, batch_size, pad_batch
 
 __all__ = ["batch_mesh", "pad_batch", "shard_batch", "BATCH_AXIS"]
 
@@ -26,33 +26,6 @@ def batch_mesh(devices=None) -> Mesh:
     return Mesh(devs.reshape(-1), (BATCH_AXIS,))
 
 
-def _batch_size(tree) -> int:
-    # walk the tree and its axes together (zipping two leaf lists misaligns where a field is None)
-    sizes = set()
-    jax.tree_util.tree_map(lambda leaf, ax: ax == 0 and sizes.add(np.shape(leaf)[0]), tree, batch_in_axes(tree),
-                           is_leaf=lambda a: a is None)
-    if len(sizes) != 1:
-        raise ValueError(f"expected one batch size on the batched leaves, got {sorted(sizes)}")
-    return sizes.pop()
-
-
-def pad_batch(tree, multiple: int):
-    """Pad the batch axis to a multiple of ``multiple`` by repeating the last scenario.
-
-    Returns ``(padded, n)`` with ``n`` the original batch size; drop rows ``n:`` of the outputs.
-    """
-    n = _batch_size(tree)
-    extra = -n % multiple
-
-    def pad(leaf, ax):
-        if ax is None or extra == 0:
-            return leaf
-        leaf = jnp.asarray(leaf)
-        return jnp.concatenate([leaf, jnp.repeat(leaf[-1:], extra, axis=0)])
-
-    return jax.tree_util.tree_map(pad, tree, batch_in_axes(tree), is_leaf=lambda a: a is None), n
-
-
 def shard_batch(tree, mesh: Mesh | None = None):
     """Place ``tree`` on ``mesh``: batched leaves split along their first axis, the rest replicated.
 
@@ -62,7 +35,7 @@ def shard_batch(tree, mesh: Mesh | None = None):
     mesh = batch_mesh() if mesh is None else mesh
     split = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
     whole = NamedSharding(mesh, PartitionSpec())
-    n = _batch_size(tree)
+    n = batch_size(tree)
     if n % mesh.size:
         raise ValueError(f"batch of {n} does not split over {mesh.size} devices; pad_batch it first")
     def place(leaf, ax):

@@ -93,6 +93,25 @@ def test_vmap_batch_equals_loop_of_single_runs():
             np.testing.assert_allclose(np.asarray(getattr(batch, k))[i], v, rtol=1e-9, atol=1e-15, err_msg=k)
 
 
+def test_odd_batch_is_padded_inside_and_trimmed():
+    """simulate_batch pads an odd batch to an even one per device (XLA:CPU is slow on odd
+    ones): the rows, trajectories and gradients are those of the scenarios given, no more."""
+    cfg = SimConfig(T=0.01, dt=1e-5, dtype="float64", record_every=100)
+    g = paper_placed_gains()
+    singles = [Scenario(chen0=jnp.array(PAPER_CHEN_START) + 0.3 * i, axis=i % 3, plant=PlantParams(M=100.0 * i))
+               for i in range(3)]
+    batch = stack_scenarios(singles)
+    out = simulate_batch(g, batch, cfg)
+    assert out.metrics.mse.shape == (3,) and out.trajectory.x.shape == (3, 11, 5)
+    for i, sc in enumerate(singles):
+        np.testing.assert_allclose(out.metrics.mse[i], simulate(g, sc, cfg).metrics.mse, rtol=1e-12)
+    total = lambda k3, scs: jnp.sum(simulate_batch(g.replace(k3=k3), scs, cfg).metrics.mse)  # noqa: E731
+    grad = jax.grad(total)(100.0, batch)
+    assert np.isfinite(grad)
+    np.testing.assert_allclose(grad, sum(jax.grad(lambda k3, sc=sc: simulate(g.replace(k3=k3), sc, cfg).metrics.mse)(100.0)
+                                         for sc in singles), rtol=1e-9)
+
+
 def test_batch_over_gains_and_no_retrace_per_scenario():
     cfg = SimConfig(T=0.02, dt=1e-5, dtype="float64")
     g = paper_placed_gains()

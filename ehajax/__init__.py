@@ -38,16 +38,18 @@ from .loop import (
     Trajectory,
     advance,
     batch_in_axes,
+    batch_size,
     closed_loop_field,
     initial_state,
     measure,
+    pad_batch,
     rollout,
     simulate,
     simulate_batch,
     stack_scenarios,
 )
 from .metrics import METRIC_NAMES, Metrics, aggregate
-from .parallel import BATCH_AXIS, batch_mesh, pad_batch, shard_batch
+from .parallel import BATCH_AXIS, batch_mesh, shard_batch
 from .params import FrictionParams, PlantParams
 from .physical import HydraulicParams, centre_state, chamber_volumes, physical_field, physical_rates, relieve
 from .sensor import MeasurementNoise

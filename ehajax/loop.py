@@ -48,6 +48,8 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "stack_scenarios",
+    "batch_size",
+    "pad_batch",
     "batch_in_axes",
     "N_STATE",
     "PLANTS",

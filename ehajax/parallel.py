@@ -13,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .loop import batch_in_axes, batch_size, pad_batch
+from .loop import batch_in_axes, batch_size
 
-__all__ = ["batch_mesh", "pad_batch", "shard_batch", "BATCH_AXIS"]
+__all__ = ["batch_mesh", "shard_batch", "BATCH_AXIS"]
 
 BATCH_AXIS = "batch"
 
@@ -29,7 +29,7 @@ def batch_mesh(devices=None) -> Mesh:
 def shard_batch(tree, mesh: Mesh | None = None):
     """Place ``tree`` on ``mesh``: batched leaves split along their first axis, the rest replicated.
 
-    The batch size must be a multiple of the mesh size (see :func:`pad_batch`).  With several
+    The batch size must be a multiple of the mesh size (see :func:`ehajax.pad_batch`).  With several
     processes (``jax.distributed``), every process passes the same host data.
     """
     mesh = batch_mesh() if mesh is None else mesh

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -236,7 +237,8 @@ def test_chunks_are_sized_from_xla_memory_when_not_given(spec, tmp_path):
     run = json.loads((tmp_path / "run.json").read_text())
     sizing = run["chunk_sizing"]
     assert sizing["source"] == "memory" and sizing["bytes_per_trajectory"] > 0
-    assert sizing["fits_samples"] > 6 and run["chunk"] == 6  # everything fits: one chunk of all samples
+    assert sizing["fits_trajectories"] > 6 * 2 and run["chunk"] == 6  # everything fits: one chunk of all samples
+    assert sizing["call_batch"] == 6144 * jax.device_count()  # the CPU default per device
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["tables"]["paper"]["sensitivity"] is None and s["comparison"] == {}
 
@@ -267,6 +269,10 @@ def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
     assert [len(c) for c in runner.calls(2)] == [22, 11]
     out, traj = runner.run(0, 4, 4)
     assert traj == 3 * (4 + 10 * 2) * sp.segments
+    runner.batch = 10  # the sign call's 88 trajectories in 9 pieces of 10, the last padded
+    split, _ = runner.run(0, 4, 4)
+    for k, v in out.items():
+        np.testing.assert_array_equal(split[k], v, err_msg=k)
     sim = lambda g, idx: per_sample(runner._sim(g, runner.scenarios(idx)), sp.segments, sp.length)  # noqa: E731
     for j, src in enumerate(sources):
         alone = sim(src.gains, np.arange(4))

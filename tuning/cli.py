@@ -252,7 +252,11 @@ def _parser() -> argparse.ArgumentParser:
     w.add_argument("--plant", choices=("paper", "physical"),
                    help="plant model of the runs (default: the spec's [digital] plant, else paper)")
     w.add_argument("--out", default="results/sweep", help="output folder (default results/sweep)")
-    w.add_argument("--chunk", type=int, help="samples per chunk (default: sized to memory, at most 2048)")
+    w.add_argument("--chunk", type=int, help="samples per chunk, the unit of resuming (default: sized to memory, "
+                                             "at most 4096)")
+    w.add_argument("--device-batch", type=int, metavar="N",
+                   help="trajectories per device in one simulator call (default 6144 on a CPU, else what memory "
+                        "allows)")
     w.add_argument("--sensitivity-samples", type=int, default=256, metavar="K",
                    help="gain sensitivities for the first K samples (10 extra runs each; 0 = none; default 256)")
     w.add_argument("--sensitivity-step", type=float, default=0.05, metavar="H",
@@ -579,7 +583,7 @@ def _sweep(a) -> int:
     spec = load_spec(a.uncertainty, **({"digital": {"plant": a.plant}} if a.plant is not None else {}))
     sources = resolve_gains(a.gains, a.row)
     settings = SweepSettings(samples=a.samples, seed=a.seed, chunk=a.chunk, sensitivity_samples=a.sensitivity_samples,
-                             sensitivity_step=a.sensitivity_step)
+                             sensitivity_step=a.sensitivity_step, device_batch=a.device_batch)
     out = Path(a.out)
     if distributed.is_main():
         out.mkdir(parents=True, exist_ok=True)

@@ -101,6 +101,10 @@ class SweepSettings:
     # this 2-core CPU (its best batch moved between 4096 and 65536 across runs; 1024 cost 1.2-1.6x
     # more).  Before, 2048 against 512: 260 against 183 trajectory-s per wall-s (1.42x).
     max_chunk: int = 4096
+    # Trajectories per device in one simulator call (None: 6144 on a CPU, else what memory
+    # allows).  In the sweep's scenario on this 2-core CPU, 8192 and more per device cost
+    # ~10-20 % more per trajectory-step than 2048-6144 (cache), so a chunk's calls are split.
+    device_batch: int | None = None
     memory_fraction: float = 0.25
     sensitivity_samples: int = 256
     sensitivity_step: float = 0.05
@@ -110,6 +114,8 @@ class SweepSettings:
             raise ValueError(f"--samples must be >= 1, got {self.samples}")
         if self.chunk is not None and self.chunk < 1:
             raise ValueError(f"--chunk must be >= 1, got {self.chunk}")
+        if self.device_batch is not None and self.device_batch < 2:
+            raise ValueError(f"--device-batch must be >= 2, got {self.device_batch}")
         if self.sensitivity_samples < 0:
             raise ValueError(f"--sensitivity-samples must be >= 0, got {self.sensitivity_samples}")
         if not 0 < self.sensitivity_step < 0.5:
@@ -176,7 +182,9 @@ class _Runner:
     go to the simulator as one batch with gains per trajectory: the sensitivity runs alone are
     small batches (384 trajectories for 128 samples), which cost 1.8x more per trajectory-step
     than 6000 (32.7 against 18.0 ns in one A/B run, float32, 2 devices), while gains per
-    trajectory cost 3 % more than shared ones (18.6 against 18.0).
+    trajectory cost 3 % more than shared ones (18.6 against 18.0).  A call longer than
+    ``batch`` trajectories is split into equal pieces (the last padded), so that one shape
+    compiles once.
     """
 
     def __init__(self, spec, sources, settings, draws, chen0, mesh):
@@ -185,6 +193,7 @@ class _Runner:
         self.S = len(chen0)
         self.timing = {"steps": 0, "run_s": 0.0, "compile_s": 0.0}
         self._compiled = {}
+        self.batch = None  # trajectories per simulator call (set by the chunk sizing); None = no cap
 
     def _sim(self, g, sc):
         """Metrics of one batch on the host.  Compiling is timed apart from running: each batch
@@ -237,6 +246,19 @@ class _Runner:
                                                        "temp_size_in_bytes"))
         return total / (c * self.S)
 
+    def _split(self, tree) -> dict:
+        """Metrics of a (gains, scenarios) batch on the host, in calls of at most ``batch``
+        trajectories: equal pieces, a multiple of twice the devices, the last one padded."""
+        total, step = eh.batch_size(tree), 2 * self.mesh.size
+        k = 1 if self.batch is None else -(-total // self.batch)
+        piece = -(-total // (k * step)) * step
+        tree, _ = eh.pad_batch(tree, piece)
+        rows = lambda lo: jax.tree_util.tree_map(  # noqa: E731
+            lambda leaf, ax: leaf if ax is None else leaf[lo:lo + piece], tree, eh.batch_in_axes(tree),
+            is_leaf=lambda a: a is None)
+        outs = [self._sim(*eh.shard_batch(rows(lo), self.mesh)) for lo in range(0, eh.batch_size(tree), piece)]
+        return {key: np.concatenate([o[key] for o in outs])[:total] for key in outs[0]}
+
     def run(self, lo: int, hi: int, c: int) -> tuple[dict, int]:
         """Samples lo..hi−1, padded to c by repeating the last one.  Returns arrays per table and
         how many (unpadded) trajectories were simulated."""
@@ -248,8 +270,8 @@ class _Runner:
         res = {}
         for jobs in self.calls(n_sens):
             parts = [idx if name is None else idx_sens for _, name, _, _ in jobs]
-            gains = eh.shard_batch(stack_gains([(g, len(p) * S) for (*_, g), p in zip(jobs, parts)]), self.mesh)
-            m = self._sim(gains, self.scenarios(np.concatenate(parts)))
+            m = self._split((stack_gains([(g, len(p) * S) for (*_, g), p in zip(jobs, parts)]),
+                             chunk_scenarios(self.draws, np.concatenate(parts), self.chen0, self.s.seed)))
             at = 0
             for (j, name, f, _), p in zip(jobs, parts):
                 res[j, name, f] = per_sample({k: v[at:at + len(p) * S] for k, v in m.items()}, S, self.spec.length)
@@ -306,11 +328,19 @@ def _chunk_size(runner, s: SweepSettings, n_dev: int) -> tuple[int, dict]:
     budget *= s.memory_fraction
     probe = max(n_dev, 64 // n_dev * n_dev)
     per = runner.bytes_per_trajectory(probe)
-    # one call holds every table of a switch law, and their sensitivity runs
-    tables = max(len(jobs) for jobs in runner.calls(0))
-    fit = int(budget // (per * runner.S * tables)) - 2 * len(SENS_GAINS) * s.sensitivity_samples
-    c = max(n_dev, min(s.max_chunk, s.samples, fit) // n_dev * n_dev)
-    return c, {"source": "memory", "bytes_per_trajectory": per, "budget_bytes": budget, "fits_samples": fit}
+    fit = int(budget // per)  # trajectories in one simulator call
+    c = max(n_dev, min(s.max_chunk, s.samples, fit // runner.S) // n_dev * n_dev)
+    return c, {"source": "memory", "bytes_per_trajectory": per, "budget_bytes": budget, "fits_trajectories": fit}
+
+
+def _call_batch(s: SweepSettings, n_dev: int, platform: str, fit: int | None) -> int | None:
+    """Trajectories per simulator call: ``device_batch`` (default 6144 on a CPU) per device,
+    no more than fits memory, a multiple of twice the devices; None = no cap."""
+    per_dev = s.device_batch or (6144 if platform == "cpu" else None)
+    caps = [x for x in (per_dev * n_dev if per_dev else None, fit) if x]
+    if not caps:
+        return None
+    return max(2 * n_dev, min(caps) // (2 * n_dev) * (2 * n_dev))
 
 
 def _stats(v: np.ndarray) -> dict | None:
@@ -464,6 +494,9 @@ def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = F
     runner = _Runner(spec, sources, settings, draws, chen0, mesh)
     c, sizing = _chunk_size(runner, settings, n_dev)
     c = int(dist.broadcast(np.array(c)))  # hosts may differ in memory: every process uses process 0's size
+    batch = _call_batch(settings, n_dev, jax.devices()[0].platform, sizing.get("fits_trajectories"))
+    runner.batch = None if batch is None else int(dist.broadcast(np.array(batch)))
+    sizing["call_batch"] = runner.batch
     n_chunks = math.ceil(settings.samples / c)
     chunks = out / "chunks"
     manifest = _manifest(spec, sources, settings, c)

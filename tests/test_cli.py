@@ -143,4 +143,18 @@ def test_the_flags_eha_sets_exist_in_the_installed_jaxlib():
 
     names = xla_cpu_flags()
     assert "xla_cpu_prefer_vector_width" in names
-    assert all(f[2:].split("=")[0] in names for f in FLAG_SETS.values() if f)
+    assert all(k in names for opts in FLAG_SETS.values() for k in opts)
+
+
+def test_bench_compile_options_compile_in_one_process_and_report_missing(monkeypatch):
+    """Each option set of the flags table compiles in this process; one this jaxlib does not
+    take is a row marked missing, not a crash.  A smaller vector width keeps the metrics."""
+    import tuning.bench as b
+
+    monkeypatch.setattr(b, "FLAG_SETS", {"base": {}, "256": {"xla_cpu_prefer_vector_width": 256},
+                                         "bogus": {"xla_cpu_no_such_option_here": True}})
+    t = b.flags_table(True, lambda m: None, B=8, rounds=1)
+    rows = {r["flags"]: r for r in t["rows"]}
+    assert rows["base"]["identical_metrics"] and rows["base"]["ns_per_traj_step"] > 0
+    assert rows["256"]["identical_metrics"]
+    assert "missing" in rows["bogus"] and "xla_cpu_no_such_option_here" in rows["bogus"]["missing"]

@@ -161,20 +161,17 @@ def sweep_table(quick: bool, progress, samples: int = 2048) -> list[dict]:
     return rows
 
 
-#: XLA:CPU options tried by :func:`flags_table` on top of what `eha` sets (each in a fresh
-#: process: XLA reads its flags once).
+#: XLA:CPU options tried by :func:`flags_table`: compile options on top of what ``XLA_FLAGS``
+#: (as `eha` sets it) gives, so every variant compiles and runs in one process.
 FLAG_SETS = {
-    "as `eha` sets them": "",
-    "XLA's default vector width (256 bit)": "--xla_cpu_prefer_vector_width=256",
-    "+ fast math": "--xla_cpu_enable_fast_math=true",
-    "+ single-threaded Eigen": "--xla_cpu_multi_thread_eigen=false",
+    "as `eha` sets them": {},
+    "XLA's default vector width (256 bit)": {"xla_cpu_prefer_vector_width": 256},
+    "+ fast math": {"xla_cpu_enable_fast_math": True},
+    "+ single-threaded Eigen": {"xla_cpu_multi_thread_eigen": False},
+    "+ region-analysis copy insertion": {"xla_cpu_copy_insertion_use_region_analysis": True},
+    "+ concurrency-optimized scheduler": {"xla_cpu_enable_concurrency_optimized_scheduler": True},
+    "fusion emitters off": {"xla_cpu_use_fusion_emitters": False},
 }
-_PROBE = """
-import json, sys
-from tuning.bench import _forward, DEFAULT
-r = _forward(int(sys.argv[1]), int(sys.argv[2]), "float32", DEFAULT)
-print("RESULT " + json.dumps(r))
-"""
 
 
 def xla_cpu_flags() -> list[str]:
@@ -190,28 +187,41 @@ def xla_cpu_flags() -> list[str]:
     return sorted(n.decode() for n in names if not n.endswith(b"_"))
 
 
-def flags_table(quick: bool, progress, B: int = 16384) -> dict:
-    """The default scenario at batch B under each of :data:`FLAG_SETS`, one child process each."""
-    import subprocess
-    import sys
-
-    from .cli import xla_flags
-
-    names = xla_cpu_flags()
+def flags_table(quick: bool, progress, B: int = 16384, rounds: int = 5) -> dict:
+    """The default scenario at batch B compiled under each of :data:`FLAG_SETS` in this process
+    and timed in alternation (best of ``rounds``), so that every variant sees the same load;
+    whether its metrics are bit-identical to the first variant's.  An option this jaxlib does
+    not take is reported as missing."""
+    cfg = eh.SimConfig(T=_steps(B, quick) * DT, dt=DT, dtype="float32", **DEFAULT)
+    sc, _ = _spread(_scenarios(B, jnp.float32))
+    g = _placed("sign")
+    lowered = eh.simulate_batch.lower(g, sc, cfg)
+    compiled, missing = {}, {}
+    for name, opts in FLAG_SETS.items():
+        try:
+            compiled[name] = lowered.compile(compiler_options=opts)
+        except jax.errors.JaxRuntimeError as err:  # "No such compile option: ..."
+            missing[name] = str(err).splitlines()[0]
+            progress(f"XLA option {opts}: {missing[name]}")
+    mse = {name: np.asarray(c(g, sc).metrics.mse) for name, c in compiled.items()}
+    best = {name: np.inf for name in compiled}
+    for _ in range(rounds):
+        for name, c in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(c(g, sc))
+            best[name] = min(best[name], time.perf_counter() - t)
+    ref = mse[next(iter(compiled))]
     rows = []
-    for name, extra in FLAG_SETS.items():
-        if extra and extra[2:].split("=")[0] not in names:
-            rows.append({"flags": name, "xla_flags": extra, "missing": True})
-            progress(f"XLA flag {extra}: not in this jaxlib")
+    for name, opts in FLAG_SETS.items():
+        if name in missing:
+            rows.append({"flags": name, "options": opts, "missing": missing[name]})
             continue
-        flags = xla_flags(extra)  # an explicit vector width replaces the one eha would add
-        env = {**os.environ, "XLA_FLAGS": flags}
-        out = subprocess.run([sys.executable, "-c", _PROBE, str(B), str(_steps(B, quick))], env=env,
-                             capture_output=True, text=True, check=True).stdout
-        r = json.loads(next(line for line in out.splitlines() if line.startswith("RESULT "))[7:])
-        rows.append({"flags": name, "xla_flags": flags, **r})
-        progress(f"XLA flags [{flags}]: {r['ns_per_traj_step']:.1f} ns/traj-step")
-    return {"batch": B, "rows": rows, "available": names}
+        rows.append({"flags": name, "options": opts, "ns_per_traj_step": 1e9 * best[name] / (B * cfg.n_steps),
+                     "identical_metrics": bool(np.array_equal(mse[name], ref)),
+                     "max_rel_diff": float(np.max(np.abs(mse[name] / ref - 1)))})
+        progress(f"XLA options {opts}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
+    return {"batch": B, "rounds": rounds, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
+            "available": xla_cpu_flags()}
 
 
 def plant_table(quick: bool, progress, B: int = 1024) -> dict:
@@ -409,10 +419,14 @@ def markdown(r: dict) -> str:
                   "| unroll | ns / traj-step | compile s |", "|---|---|---|"]
         lines += [f"| {x['unroll']} | {x['ns_per_traj_step']:.2f} | {x['compile_s']:.2f} |" for x in u]
         fl = r["flags"]
-        lines += ["", f"## XLA:CPU flags (same setting, batch {fl['batch']}, one process each)", "",
-                  "| flags | XLA_FLAGS | ns / traj-step |", "|---|---|---|"]
-        lines += [f"| {x['flags']} | `{x['xla_flags']}` | "
-                  + ("not in this jaxlib" if x.get("missing") else f"{x['ns_per_traj_step']:.2f}") + " |" for x in fl["rows"]]
+        lines += ["", f"## XLA:CPU compile options (same setting, batch {fl['batch']}, one process, alternating, "
+                  f"best of {fl.get('rounds', '?')})", "",
+                  "| options | on top of XLA_FLAGS | ns / traj-step | metrics |", "|---|---|---|---|"]
+        lines += [f"| {x['flags']} | `{json.dumps(x['options'])}` | "
+                  + ("not in this jaxlib | |" if x.get("missing") else
+                     f"{x['ns_per_traj_step']:.2f} | " + ("identical" if x["identical_metrics"]
+                                                           else f"differ (up to {x['max_rel_diff']:.1e} in MSE)") + " |")
+                  for x in fl["rows"]]
         lines += ["", f"{len(fl['available'])} `xla_cpu_*` options exist in this jaxlib: "
                   + ", ".join(f"`{n}`" for n in fl["available"]) + "."]
         sw = r["sweep"]

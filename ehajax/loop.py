@@ -624,7 +624,9 @@ simulate_batch.__doc__ = """Jitted ``vmap`` of :func:`rollout` over a batch of s
 Every leaf of ``scenarios`` or ``gains`` with a leading batch axis (``chen0`` of shape (B, 3),
 ``plant.M`` of shape (B,), ``gains.k3`` of shape (B,), …) is mapped; leaves without one are
 shared by the whole batch.  Shapes, not values, decide recompilation, so any batch of the same
-shapes reuses the compiled loop."""
+shapes reuses the compiled loop.  A batch that is not a multiple of twice the device count is
+padded inside (repeating its last scenario) and the copies dropped from the result: XLA:CPU ran
+an odd batch per device 1.6-2.3x slower."""
 
 
 def stack_scenarios(scenarios) -> Scenario:

@@ -46,9 +46,10 @@ class MeasurementNoise:
 
         Two Threefry blocks give the four 32-bit words (``jax.random.fold_in`` then ``normal``
         would hash five blocks for the same four draws: the loop draws once per controller
-        sample, and the saving measured 1.1-1.3 ns of 15-17 per trajectory-step in the sweep's
-        scenario).  Each word's top 24 bits make a uniform on the odd multiples of 2^-24 in
-        (-1, 1), symmetric about 0, and ``√2·erf⁻¹`` maps it to a standard normal (|z| < 5.4).
+        sample, and the saving measured 1.0-1.9 ns of 15-18 per trajectory-step in the sweep's
+        scenario, in one process).  Each word's top 24 bits make a uniform on the odd multiples
+        of 2^-24 in (-1, 1), symmetric about 0, and ``√2·erf⁻¹`` maps it to a standard normal
+        (|z| < 5.4).
         """
         sigma = jnp.asarray(self.sigma)
         j = jnp.asarray(index, jnp.uint32)

@@ -162,17 +162,14 @@ def _scaled(g: eh.Gains, name: str, factor: float) -> eh.Gains:
     return g.replace(**{name: getattr(g, name) * factor})
 
 
-_GAIN_LEAVES = ("k0", "k1", "k2", "k3", "k4", "phi")
-
-
 def stack_gains(parts) -> eh.Gains:
     """One Gains with a value per trajectory from ``[(gains, n), ...]``: n trajectories of each,
     in order.  Every part must share the static fields (``switch``, ``branch``)."""
-    first = parts[0][0]
-    if any((g.switch, g.branch) != (first.switch, first.branch) for g, _ in parts):
+    gains, counts = zip(*parts)
+    if len({(g.switch, g.branch) for g in gains}) > 1:
         raise ValueError("stack_gains: the parts differ in switch or branch (static fields)")
-    return first.replace(**{k: np.concatenate([np.full(n, getattr(g, k), np.float64) for g, n in parts])
-                            for k in _GAIN_LEAVES})
+    return jax.tree_util.tree_map(
+        lambda *leaf: np.concatenate([np.full(n, v, np.float64) for v, n in zip(leaf, counts)]), *gains)
 
 
 class _Runner:

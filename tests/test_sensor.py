@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ def _sc(key, sigma=SIGMA, M=300.0):
 
 def test_samples_have_the_given_standard_deviations():
     n = MeasurementNoise(sigma=jnp.asarray(SIGMA), key=jnp.asarray([3, 4], jnp.uint32))
-    draws = np.stack([np.asarray(n.sample(i)) for i in range(4000)])
+    draws = np.asarray(jax.vmap(n.sample)(jnp.arange(4000)))
     np.testing.assert_allclose(draws.std(0) / SIGMA, 1.0, atol=0.05)
     np.testing.assert_allclose(draws.mean(0) / SIGMA, 0.0, atol=0.05)
     assert np.abs(np.corrcoef(draws.T) - np.eye(4)).max() < 0.06  # independent states
@@ -28,8 +29,8 @@ def test_samples_are_standard_normal_and_white(dtype):
     between successive samples, nor between two scenarios' streams."""
     from scipy import stats
 
-    draws = {k: np.stack([np.asarray(MeasurementNoise(sigma=np.ones(4, dtype), key=np.array([k, 9], np.uint32)).sample(i))
-                          for i in range(5000)]) for k in (0, 1)}
+    draws = {k: np.asarray(jax.vmap(MeasurementNoise(sigma=np.ones(4, dtype), key=np.array([k, 9], np.uint32)).sample)(
+        jnp.arange(5000))) for k in (0, 1)}
     for d in draws.values():
         assert d.dtype == dtype
         for col in d.T:

@@ -9,6 +9,7 @@ no network beyond what the build backend needs (setuptools, like ``make test`` i
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -69,3 +70,33 @@ def test_installed_package_runs_from_a_temporary_folder(installed):
           "--out", "sweep", "--quiet"], run)
     summary = json.loads((run / "sweep" / "summary.json").read_text())
     assert summary and (run / "sweep" / "samples.csv").is_file()
+
+
+def _release(v):
+    return tuple(int(p) for p in v.split(".")[:3] if p.isdigit())
+
+
+def test_the_jax_pin_admits_the_installed_jax_and_the_next_minor():
+    import tomllib
+
+    import jax
+
+    spec = next(d for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+                if d.startswith("jax"))
+    bounds = {m[1]: _release(m[2]) for m in (re.fullmatch(r"(>=|<)([\d.]+)", c) for c in spec[3:].split(","))}
+    assert set(bounds) == {">=", "<"}, spec
+    assert bounds[">="] <= _release(jax.__version__) < bounds["<"]
+    # the accelerator image has jax 0.11: the pin must let pip keep it there
+    assert bounds[">="] <= (0, 11) < bounds["<"]
+
+
+def test_a_deprecation_warning_from_the_package_fails_the_tests():
+    import warnings
+
+    # pyproject's filterwarnings turns a DeprecationWarning raised in ehajax or tuning into an
+    # error, so a deprecated JAX API the code calls shows here before a jax release removes it
+    for module in ("ehajax.loop", "tuning.optimize"):
+        with pytest.raises(DeprecationWarning):
+            warnings.warn_explicit("deprecated", DeprecationWarning, "f.py", 1, module=module)
+    with pytest.warns(DeprecationWarning):  # another library's stays a warning
+        warnings.warn_explicit("deprecated elsewhere", DeprecationWarning, "f.py", 1, module="somelib")

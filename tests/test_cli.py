@@ -187,3 +187,20 @@ def test_bench_compile_options_compile_in_one_process_and_report_missing(monkeyp
     assert rows["base"]["identical_metrics"] and rows["base"]["ns_per_traj_step"] > 0
     assert rows["256"]["identical_metrics"]
     assert "missing" in rows["bogus"] and "xla_cpu_no_such_option_here" in rows["bogus"]["missing"]
+
+
+def test_bench_times_the_gradient_on_the_default_tuning_problem():
+    """The gradient target's table runs `eha tune`'s own default problem (its settings, its
+    training loop) in every grad mode; both modes give one gradient, each dearer than the forward."""
+    from tuning.bench import tuning_gradient_table
+    from tuning.tune import TuneSettings, training_config
+
+    s = TuneSettings()
+    t = tuning_gradient_table(lambda m: None, rounds=1)
+    assert t["batch"] == s.segments * 3 * s.n_M and t["default_mode"] == s.grad_mode
+    assert (t["T"], t["dt"], t["control_every"]) == (s.segment_length, s.dt, training_config(s).control_every)
+    assert len(t["parameters"]) == 6  # the five gains' parameters and log(k4/phi)
+    assert set(t["modes"]) == {"forward", "fwd", "rev"}
+    for m in ("fwd", "rev"):
+        assert t["modes"][m]["over_forward"] > 1 and t["modes"][m]["max_rel_diff_vs_default"] < 1e-3
+        assert t["modes"][m]["per_step"]["kernels"] > t["modes"]["forward"]["per_step"]["kernels"]

@@ -18,10 +18,11 @@ import numpy as np
 
 import ehajax as eh
 
-from .objective import Objective
-from .optimize import grad_fn
+from .objective import Objective, scenario_set, spread
+from .optimize import GRAD_MODES, grad_fn
 from .space import Space
 from .sweep import xla_bytes
+from .tune import TuneSettings, training_config
 
 __all__ = ["run_bench", "markdown"]
 
@@ -43,6 +44,18 @@ def _best(fn, repeats: int) -> float:
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t)
     return min(ts)
+
+
+def _alternating(calls: dict, rounds: int) -> dict:
+    """Best wall time [s] of each zero-argument call, run in turn ``rounds`` times, so every call
+    sees the same load."""
+    best = {name: np.inf for name in calls}
+    for _ in range(rounds):
+        for name, fn in calls.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[name] = min(best[name], time.perf_counter() - t)
+    return best
 
 
 def _scenarios(n: int, dtype, seed: int = 0, split: str = "train", M=None):
@@ -251,12 +264,7 @@ def flags_table(quick: bool, progress, B: int = 16384, rounds: int = 5) -> dict:
             missing[name] = str(err).splitlines()[0]
             progress(f"XLA option {opts}: {missing[name]}")
     mse = {name: np.asarray(c(g, sc).metrics.mse) for name, c in compiled.items()}
-    best = {name: np.inf for name in compiled}
-    for _ in range(rounds):
-        for name, c in compiled.items():
-            t = time.perf_counter()
-            jax.block_until_ready(c(g, sc))
-            best[name] = min(best[name], time.perf_counter() - t)
+    best = _alternating({name: (lambda c=c: c(g, sc)) for name, c in compiled.items()}, rounds)
     ref = mse[next(iter(compiled))]
     rows = []
     for name, opts in FLAG_SETS.items():
@@ -286,6 +294,10 @@ def _tuning_objective(cfg):
     """``eha tune``'s objective (eigenvalue space, penalised cost, mean) with the scenarios as an
     argument, so a sharded batch stays sharded inside the compiled program."""
     return Objective(Space("eigs"), _scenarios(1, jnp.float32), cfg).of_scenarios
+
+
+#: The row of :func:`gradient_table` whose memory is each ``grad_mode``'s.
+GRAD_MEMORY = {"fwd": "jacfwd", "rev": "checkpoint"}
 
 
 def gradient_table(quick: bool, progress, B: int = 256) -> dict:
@@ -325,6 +337,40 @@ def gradient_table(quick: bool, progress, B: int = 256) -> dict:
             ref = grads["jacfwd"]
             out[mode]["max_rel_diff_vs_jacfwd"] = float(np.max(np.abs(grads[mode] - ref) / (np.abs(ref) + 1e-30)))
     return {"batch": B, "steps": base.n_steps, "parameters": list(Space("eigs").names), "modes": out}
+
+
+def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> dict:
+    """Gradient ÷ forward on ``eha tune``'s default problem as it runs: the :class:`TuneSettings`
+    defaults (its first condition: segments × 3 axes × n_M values of M, one segment of
+    ``segment_length`` at ``dt`` with the controller at ``control_rate``, the training friction,
+    :func:`tuning.tune.training_config`), a tanh row with its layer tuned (the 5 gains' parameters
+    and log k4/φ) at a ``budget`` A/s chattering budget, from the paper design.  Every mode of
+    :data:`tuning.optimize.GRAD_MODES` is timed against the forward objective in alternation
+    (best of ``rounds``); ``rev`` with the checkpoint, as ``eha tune --grad-mode rev`` runs it.
+    """
+    s = TuneSettings()
+    train, _ = scenario_set(s.segments, s.seed, "train", np.linspace(*s.M_range, s.n_M))
+    train = spread(train)
+    space = Space(s.space, s.complex_pair, tune_phi=True)
+    theta = jnp.asarray(space.theta(eh.paper_placed_gains().replace(phi=s.phi0, branch=s.branch)), jnp.float32)
+    compiled, cfgs = {}, {}
+    for mode in ("forward", *GRAD_MODES):
+        cfgs[mode] = dataclasses.replace(training_config(s), checkpoint=mode == "rev")
+        obj = Objective(space, train, cfgs[mode], s.weights, s.objective, switch="tanh", branch=s.branch, budget=budget)
+        of = lambda th, sc, obj=obj: obj.of_scenarios(th, None, sc)  # noqa: E731
+        compiled[mode] = (jax.jit(of) if mode == "forward" else grad_fn(of, mode)).lower(theta, train).compile()
+    best = _alternating({m: (lambda c=c: c(theta, train)) for m, c in compiled.items()}, rounds)
+    modes = {m: {"run_s": best[m], "over_forward": best[m] / best["forward"],
+                 "per_step": loop_kernels(compiled[m], cfgs[m])} for m in compiled}
+    grads = {m: np.asarray(compiled[m](theta, train)[1], np.float64) for m in GRAD_MODES}
+    ref = grads[s.grad_mode]
+    for m in GRAD_MODES:  # the modes compute one gradient
+        modes[m]["max_rel_diff_vs_default"] = float(np.max(np.abs(grads[m] - ref) / (np.abs(ref) + 1e-30)))
+    progress("default tuning problem: " + ", ".join(f"{m} {v['over_forward']:.2f}x" for m, v in modes.items()))
+    cfg = cfgs["forward"]
+    return {"default_mode": s.grad_mode, "budget": budget, "batch": int(train.chen0.shape[0]), "T": cfg.T,
+            "dt": cfg.dt, "control_every": cfg.control_every, "steps": cfg.n_steps, "friction": cfg.friction,
+            "parameters": list(space.names), "modes": modes}
 
 
 def baselines(quick: bool, progress) -> dict:
@@ -403,18 +449,23 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     sweep = sweep_table(quick, progress)
     plants = plant_table(quick, progress)
     grad = gradient_table(quick, progress)
+    tuning_grad = tuning_gradient_table(progress)
     base = baselines(quick, progress)
     steps = step_size_study(quick, progress)
     f32_big = [r for r in fwd if r["dtype"] == "float32" and r["batch"] >= 1024]
     best_mode = min((m for m in grad["modes"] if m != "forward"), key=lambda m: grad["modes"][m]["over_forward"])
+    default_mode = tuning_grad["default_mode"]
     head = {
         "ns_per_traj_step": min(r["ns_per_traj_step"] for r in f32_big),
         "traj_s_per_s": max(r["traj_s_per_s"] for r in f32_big),
         "vs_scipy": base["vs_scipy"],
         "vs_numpy": base["vs_numpy"],
-        "grad_mode": best_mode,
-        "grad_over_forward": grad["modes"][best_mode]["over_forward"],
-        "grad_peak_mem_gib": grad["modes"][best_mode]["peak_mem_gib_1e5x256"],
+        # the target: the default mode on the default tuning problem (the issue's acceptance)
+        "grad_mode": default_mode,
+        "grad_over_forward": tuning_grad["modes"][default_mode]["over_forward"],
+        "grad_peak_mem_gib": grad["modes"][GRAD_MEMORY[default_mode]]["peak_mem_gib_1e5x256"],
+        "best_long_grad_mode": best_mode,
+        "best_long_grad_over_forward": grad["modes"][best_mode]["over_forward"],
         "compile_s": max(r["compile_s"] for r in fwd),
         "best_batch": min(f32_big, key=lambda r: r["ns_per_traj_step"])["batch"],
         "sweep_ns_per_traj_step": sweep[0]["ns_per_traj_step"],
@@ -430,7 +481,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "forward": fwd, "duration": duration, "unroll": unroll, "flags": flags, "sweep": sweep, "plants": plants,
-        "gradient": grad, "baselines": base, "step_size": steps,
+        "gradient": grad, "tuning_gradient": tuning_grad, "baselines": base, "step_size": steps,
     }
 
 
@@ -454,7 +505,8 @@ def markdown(r: dict) -> str:
     ]
     for k, t in r["targets"].items():
         lines.append(f"| {k} | {r[k]:.4g} | {t['target']} | {'yes' if t['met'] else 'no'} |")
-    lines += ["", f"Best gradient mode: `{r['grad_mode']}`. XLA_FLAGS: `{r.get('xla_flags', '?')}`.", "",
+    lines += ["", f"Gradient target: `eha tune`'s default mode (`{r['grad_mode']}`) on its default problem (below). "
+              f"XLA_FLAGS: `{r.get('xla_flags', '?')}`.", "",
               "## Forward (10 kHz ZOH, hard friction, sign law, dt = 1e-5 s)", "",
               "| dtype | batch | steps | ns / traj-step | traj-s / s | XLA memory MiB | compile s | kernels / step "
               "(array reads) |", "|---|---|---|---|---|---|---|---|"]
@@ -504,6 +556,20 @@ def markdown(r: dict) -> str:
     lines += ["", "Kernels / step: what XLA:CPU runs per plant step (the body of the loop over a controller "
               "period), with the array operands they read; in reverse mode the forward and backward loops "
               "of a period together."]
+    t = r.get("tuning_gradient")
+    if t:
+        lines += ["", f"## Gradient on `eha tune`'s default problem ({t['batch']} trajectories, T = {t['T']:g} s, "
+                  f"dt = {t['dt']:g} s, control every {t['control_every']} steps, {t['friction']} friction, tanh row "
+                  f"at {t['budget']:g} A/s; w.r.t. {', '.join(t['parameters'])})", "",
+                  "| mode | time / forward | max rel. diff vs the default | kernels / plant step (array reads) |",
+                  "|---|---|---|---|"]
+        names = {"fwd": "fwd (jacfwd)", "rev": "rev (checkpoint)"}
+        for m, v in t["modes"].items():
+            star = " (default)" if m == t["default_mode"] else ""
+            lines.append(f"| {names.get(m, m)}{star} | {v['over_forward']:.2f} | "
+                         f"{v.get('max_rel_diff_vs_default', float('nan')):.1e} | {_per_step(v)} |")
+        lines += ["", f"Best long-run mode in the table above: `{r['best_long_grad_mode']}`, "
+                  f"{r['best_long_grad_over_forward']:.2f}× forward."]
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",
               "|---|---|---|",

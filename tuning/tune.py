@@ -47,7 +47,7 @@ from .space import Space
 from .table import dumps_json, row_from_gains, to_csv
 from .uncertainty import load_spec
 
-__all__ = ["TuneSettings", "tune", "validation_config", "heldout_M", "METHODS"]
+__all__ = ["TuneSettings", "tune", "training_config", "validation_config", "heldout_M", "METHODS"]
 
 METHODS = ("auto", "adam", "sgd", "lbfgs", "cem", "cma", "hybrid")
 #: Default chattering budgets [A/s]; inf is the sign-law row.
@@ -217,6 +217,15 @@ def _feasible_start(obj: Objective, theta: np.ndarray, say) -> np.ndarray:
     return th
 
 
+def training_config(s: TuneSettings) -> eh.SimConfig:
+    """The loop the descent trains on: a segment of ``segment_length`` at ``dt`` with the controller
+    at ``control_rate``, the training friction, and ``jax.checkpoint`` per controller period
+    where the gradient is taken in reverse mode (``grad_mode = rev`` or L-BFGS)."""
+    every = eh.SimConfig.control_every_for(s.control_rate, s.dt)
+    return eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction=s.train_friction, u_max=s.u_max,
+                        checkpoint=s.grad_mode == "rev" or s.method == "lbfgs", delay=s.delay)
+
+
 def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.FrictionParams(), chen=eh.ChenParams(),
          progress: bool = True, say=print, init: eh.Gains | None = None) -> dict:
     """Run the whole job and write gains.json, gains.csv, validation.{md,json}, tune_log.jsonl, figures.
@@ -225,9 +234,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     paper's placed design."""
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    every = eh.SimConfig.control_every_for(s.control_rate, s.dt)
-    train_cfg = eh.SimConfig(T=s.segment_length, dt=s.dt, control_every=every, friction=s.train_friction, u_max=s.u_max,
-                             checkpoint=s.grad_mode == "rev" or s.method == "lbfgs", delay=s.delay)
+    train_cfg = training_config(s)
     eval_cfg = dataclasses.replace(train_cfg, checkpoint=False)  # training setting, no gradient
     hard_cfg = dataclasses.replace(validation_config(s.heldout_T, s.delay, s.plant), u_max=s.u_max)
     log_f = open(out / "tune_log.jsonl", "w")

@@ -204,3 +204,22 @@ def test_bench_times_the_gradient_on_the_default_tuning_problem():
     for m in ("fwd", "rev"):
         assert t["modes"][m]["over_forward"] > 1 and t["modes"][m]["max_rel_diff_vs_default"] < 1e-3
         assert t["modes"][m]["per_step"]["kernels"] > t["modes"]["forward"]["per_step"]["kernels"]
+
+
+def test_bench_batches_cycle_a_pool_of_starts(monkeypatch):
+    """A bench batch larger than the pool repeats its distinct Chen starts; a smaller one is the
+    draw itself."""
+    import numpy as np
+
+    import ehajax as eh
+    import tuning.bench as b
+
+    monkeypatch.setattr(b, "START_POOL", 5)
+    b._starts.cache_clear()
+    try:
+        X = b._starts(12, 3, "train")
+        np.testing.assert_array_equal(X[:5], eh.sample_segments(5, seed=3))
+        np.testing.assert_array_equal(X[5:10], X[:5])
+        np.testing.assert_array_equal(b._starts(4, 3, "train"), eh.sample_segments(4, seed=3))
+    finally:
+        b._starts.cache_clear()

@@ -8,6 +8,7 @@ the best of a few repeats of an already compiled program.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -58,11 +59,25 @@ def _alternating(calls: dict, rounds: int) -> dict:
     return best
 
 
+#: Distinct Chen starts in a bench batch; a larger batch repeats them (cycling, with its own
+#: axis and M per trajectory).  The loop's cost does not depend on the data (no branches: the
+#: step is the same vector code for every trajectory), and drawing 65 536 starts (NumPy's
+#: transient integration) took 137 s of a 549 s quick bench, 16 384 another 27 s per table.
+START_POOL = 4096
+
+
+@functools.lru_cache(maxsize=None)
+def _starts(n: int, seed: int, split: str) -> np.ndarray:
+    X = eh.sample_segments(min(n, START_POOL), seed=seed, split=split)
+    return X[np.arange(n) % len(X)]
+
+
 def _scenarios(n: int, dtype, seed: int = 0, split: str = "train", M=None):
-    """n Chen segments cycling x, y, z, with M spread over [0, 600] N unless given."""
+    """n Chen segments (:data:`START_POOL` distinct starts at most) cycling x, y, z, with M
+    spread over [0, 600] N unless given."""
     M = np.linspace(0.0, 600.0, n) if M is None else np.full(n, float(M))
     return eh.Scenario(
-        chen0=jnp.asarray(eh.sample_segments(n, seed=seed, split=split), dtype),
+        chen0=jnp.asarray(_starts(n, seed, split), dtype),
         axis=jnp.asarray(np.arange(n) % 3, jnp.int32),
         plant=eh.PlantParams(M=jnp.asarray(M, dtype)),
     )
@@ -442,16 +457,24 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     ``jax_enable_x64`` (float32 runs stay float32: the loop casts every input)."""
     jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
-    fwd = forward_table(quick, progress)
-    duration = duration_table(quick, progress)
-    unroll = unroll_table(quick, progress)
-    flags = flags_table(quick, progress)
-    sweep = sweep_table(quick, progress)
-    plants = plant_table(quick, progress)
-    grad = gradient_table(quick, progress)
-    tuning_grad = tuning_gradient_table(progress)
-    base = baselines(quick, progress)
-    steps = step_size_study(quick, progress)
+    walls = {}
+
+    def section(name, fn, *args):
+        t = time.perf_counter()
+        out = fn(*args)
+        walls[name] = time.perf_counter() - t  # compiles included: what sizes a run on another machine
+        return out
+
+    fwd = section("forward", forward_table, quick, progress)
+    duration = section("duration", duration_table, quick, progress)
+    unroll = section("unroll", unroll_table, quick, progress)
+    flags = section("flags", flags_table, quick, progress)
+    sweep = section("sweep", sweep_table, quick, progress)
+    plants = section("plants", plant_table, quick, progress)
+    grad = section("gradient", gradient_table, quick, progress)
+    tuning_grad = section("tuning_gradient", tuning_gradient_table, progress)
+    base = section("baselines", baselines, quick, progress)
+    steps = section("step_size", step_size_study, quick, progress)
     f32_big = [r for r in fwd if r["dtype"] == "float32" and r["batch"] >= 1024]
     best_mode = min((m for m in grad["modes"] if m != "forward"), key=lambda m: grad["modes"][m]["over_forward"])
     default_mode = tuning_grad["default_mode"]
@@ -478,7 +501,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "targets": {k: {"target": f"{op} {v:g}", "met": met[k]} for k, (op, v) in TARGETS.items()},
         "quick": quick, "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
         "device_kind": jax.devices()[0].device_kind,
-        "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0,
+        "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0, "section_wall_s": walls,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "forward": fwd, "duration": duration, "unroll": unroll, "flags": flags, "sweep": sweep, "plants": plants,
         "gradient": grad, "tuning_gradient": tuning_grad, "baselines": base, "step_size": steps,
@@ -495,8 +518,9 @@ def markdown(r: dict) -> str:
         f"# eha bench{' --quick' if r['quick'] else ''}",
         "",
         f"{r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}), jax {r['jax']}, ehajax {r['ehajax']}, "
-        f"wall {r['wall_s']:.0f} s. "
-        "Regenerate with `eha bench`.",
+        f"wall {r['wall_s']:.0f} s"
+        + (" (" + ", ".join(f"{k} {v:.0f}" for k, v in r["section_wall_s"].items()) + " s)" if "section_wall_s" in r else "")
+        + ". Regenerate with `eha bench`.",
         "",
         "## Targets",
         "",

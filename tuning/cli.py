@@ -272,7 +272,7 @@ def _parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="measure forward/gradient speed, baselines and step-size accuracy",
                        description="Benchmark the batched loop; writes bench.json and bench.md (see README).")
-    b.add_argument("--quick", action="store_true", help="short runs (under 3 minutes)")
+    b.add_argument("--quick", action="store_true", help="shorter runs of every section (9 min here against 10-12 for the full run: most of either is compiling)")
     b.add_argument("--json", metavar="OUT", help="also write the figures to this JSON file")
     b.add_argument("--out", default="results/bench", help="folder for bench.json / bench.md (default results/bench)")
     b.set_defaults(run=_bench)
@@ -612,7 +612,10 @@ def _bench(a) -> int:
         check_writable(a.json)
     from tuning.bench import markdown, run_bench
 
-    r = run_bench(quick=a.quick, progress=lambda msg: print(msg, flush=True))
+    import time
+
+    t0 = time.perf_counter()
+    r = run_bench(quick=a.quick, progress=lambda msg: print(f"[{time.perf_counter() - t0:4.0f} s] {msg}", flush=True))
     name = "bench_quick" if a.quick else "bench"
     atomic_write_json(out / f"{name}.json", r)
     atomic_write_text(out / f"{name}.md", markdown(r))

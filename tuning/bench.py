@@ -592,7 +592,7 @@ def markdown(r: dict) -> str:
             star = " (default)" if m == t["default_mode"] else ""
             lines.append(f"| {names.get(m, m)}{star} | {v['over_forward']:.2f} | "
                          f"{v.get('max_rel_diff_vs_default', float('nan')):.1e} | {_per_step(v)} |")
-        lines += ["", f"Best long-run mode in the table above: `{r['best_long_grad_mode']}`, "
+        lines += ["", f"Best mode of the {g['batch']}-trajectory table before this one: `{r['best_long_grad_mode']}`, "
                   f"{r['best_long_grad_over_forward']:.2f}× forward."]
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",

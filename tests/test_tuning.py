@@ -11,7 +11,7 @@ import ehajax as eh
 from tuning.objective import Objective, Weights, aggregate_costs, scenario_set
 from tuning.optimize import Smoothing, cem, descend
 from tuning.space import Space
-from tuning.tune import TuneSettings, _conditions, _row_method, heldout_M
+from tuning.tune import TuneSettings, conditions, _row_method, heldout_M
 
 CFG = eh.SimConfig(T=0.02, dt=1e-5, control_every=10, friction="smooth", u_max=0.01, dtype="float64")
 
@@ -149,7 +149,7 @@ def test_heldout_is_disjoint_from_training():
 
 
 def test_schedule_conditions_cover_buckets():
-    conds = _conditions(TuneSettings(schedule=(0.0, 150.0, 300.0)))
+    conds = conditions(TuneSettings(schedule=(0.0, 150.0, 300.0)))
     assert [c["M"] for c in conds] == [[0.0, 75.0], [75.0, 225.0], [225.0, 300.0]]
     for c in conds:
         assert all(c["M"][0] <= m <= c["M"][1] for m in c["train_M"])

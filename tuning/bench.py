@@ -23,7 +23,7 @@ from .objective import Objective, scenario_set, spread
 from .optimize import GRAD_MODES, grad_fn
 from .space import Space
 from .sweep import xla_bytes
-from .tune import TuneSettings, training_config
+from .tune import TuneSettings, conditions, training_config
 
 __all__ = ["run_bench", "markdown"]
 
@@ -356,7 +356,7 @@ def gradient_table(quick: bool, progress, B: int = 256) -> dict:
 
 def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> dict:
     """Gradient ÷ forward on ``eha tune``'s default problem as it runs: the :class:`TuneSettings`
-    defaults (its first condition: segments × 3 axes × n_M values of M, one segment of
+    defaults (its first condition's segments × 3 axes × M values, one segment of
     ``segment_length`` at ``dt`` with the controller at ``control_rate``, the training friction,
     :func:`tuning.tune.training_config`), a tanh row with its layer tuned (the 5 gains' parameters
     and log k4/φ) at a ``budget`` A/s chattering budget, from the paper design.  Every mode of
@@ -364,7 +364,7 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
     (best of ``rounds``); ``rev`` with the checkpoint, as ``eha tune --grad-mode rev`` runs it.
     """
     s = TuneSettings()
-    train, _ = scenario_set(s.segments, s.seed, "train", np.linspace(*s.M_range, s.n_M))
+    train, _ = scenario_set(s.segments, s.seed, "train", conditions(s)[0]["train_M"])
     train = spread(train)
     space = Space(s.space, s.complex_pair, tune_phi=True)
     theta = jnp.asarray(space.theta(eh.paper_placed_gains().replace(phi=s.phi0, branch=s.branch)), jnp.float32)

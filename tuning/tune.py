@@ -47,7 +47,7 @@ from .space import Space
 from .table import dumps_json, row_from_gains, to_csv
 from .uncertainty import load_spec
 
-__all__ = ["TuneSettings", "tune", "training_config", "validation_config", "heldout_M", "METHODS"]
+__all__ = ["TuneSettings", "tune", "conditions", "training_config", "validation_config", "heldout_M", "METHODS"]
 
 METHODS = ("auto", "adam", "sgd", "lbfgs", "cem", "cma", "hybrid")
 #: Default chattering budgets [A/s]; inf is the sign-law row.
@@ -173,7 +173,7 @@ def _git_commit() -> str | None:
         return None
 
 
-def _conditions(s: TuneSettings) -> list[dict]:
+def conditions(s: TuneSettings) -> list[dict]:
     """One condition per M bucket: the range it covers and its training M values."""
     if s.schedule is None:
         lo, hi = s.M_range
@@ -253,7 +253,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
 
         def on_drawn_plants(g):
             return failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
-    for ci, cond in enumerate(_conditions(s)):
+    for ci, cond in enumerate(conditions(s)):
         lo, hi = cond["M"]
         resample = None
         if spec is None:

@@ -15,7 +15,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .loop import batch_in_axes, batch_size
 
-__all__ = ["batch_mesh", "shard_batch", "BATCH_AXIS"]
+__all__ = ["batch_mesh", "shard_batch", "replicated_like", "BATCH_AXIS"]
 
 BATCH_AXIS = "batch"
 
@@ -52,3 +52,18 @@ def shard_batch(tree, mesh: Mesh | None = None):
         batch_in_axes(tree),
         is_leaf=lambda a: a is None,
     )
+
+
+def replicated_like(tree, batch):
+    """``tree`` replicated over the mesh of ``batch`` when ``batch`` is sharded (by
+    :func:`shard_batch`), else unchanged.
+
+    A jitted function of a sharded batch returns its unbatched outputs (a parameter vector, an
+    optimiser state) replicated over that mesh.  Fed back in, they differ in sharding from a
+    host array, so its first and second calls compile twice; with its inputs placed like its
+    outputs from the start, a loop of calls compiles once.
+    """
+    leaves = [a for a in jax.tree_util.tree_leaves(batch) if isinstance(getattr(a, "sharding", None), NamedSharding)]
+    if not leaves:
+        return tree
+    return jax.device_put(tree, NamedSharding(leaves[0].sharding.mesh, PartitionSpec()))

@@ -21,10 +21,33 @@ print(json.dumps({"devices": len(jax.devices()), "rms": np.asarray(m.rms_error)[
 """
 
 
-def _run(n_dev):
+# a loop feeding a jitted step its own output: θ from the host, then θ as the step returns it
+LOOP = r"""
+import json, jax, jax.numpy as jnp, numpy as np, ehajax as eh
+sc = eh.shard_batch(eh.Scenario(chen0=jnp.ones((4, 3)), axis=jnp.zeros(4, jnp.int32), plant=eh.PlantParams()))
+out = {}
+for placed in (False, True):
+    step = jax.jit(lambda th, sc: th * 0.5 + jnp.mean(sc.chen0))
+    th = jnp.ones(3)
+    th = eh.replicated_like(th, sc) if placed else th
+    for _ in range(3):
+        th = step(th, sc)
+    out[str(placed)] = step._cache_size()
+out["plain"] = eh.replicated_like(jnp.ones(3), eh.Scenario(chen0=jnp.ones((4, 3)))).sharding.is_fully_replicated
+print(json.dumps(out))
+"""
+
+
+def _run(n_dev, script=SCRIPT):
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}", "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_inputs_placed_like_the_outputs_compile_once():
+    """On 2 devices a step fed its own output compiles twice from a host θ, once from a θ
+    replicated over the batch's mesh; an unsharded batch leaves θ as it is."""
+    assert _run(2, LOOP) == {"False": 2, "True": 1, "plain": True}
 
 
 def test_one_and_two_host_devices_give_identical_results():

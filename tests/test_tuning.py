@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ehajax as eh
-from tuning.objective import Objective, Weights, aggregate_costs, scenario_set
+from tuning.objective import Objective, Weights, aggregate_costs, barrier, evaluate, scenario_set
 from tuning.optimize import Smoothing, cem, descend
 from tuning.space import Space
 from tuning.tune import TuneSettings, conditions, _row_method, heldout_M
@@ -109,6 +109,41 @@ def test_budget_barrier_is_infinite_above_the_budget():
     inside = dataclasses.replace(obj, budget=2.0 * rate)
     assert float(inside(th)) == pytest.approx(free * (1 - 0.05 * np.log(0.5)), rel=1e-9)
     assert np.isinf(float(dataclasses.replace(obj, budget=0.5 * rate)(th)))
+
+
+def test_rows_that_differ_only_in_budget_share_one_compiled_program():
+    """The budget is a leaf of the Objective pytree: evaluate compiles once for both budgets and
+    gives each its own barrier, the value of a direct call (where the budget is a constant)."""
+    obj = _obj(space=Space("eigs", tune_phi=True))
+    th = jnp.asarray(obj.space.theta(eh.paper_placed_gains(phi=1e5)))
+    _, m = obj.per_scenario(th)
+    rate = float(np.mean(m.u_tv) / CFG.T)
+    assert [type(v) for v in jax.tree_util.tree_leaves(obj)] == [type(v) for v in jax.tree_util.tree_leaves(
+        obj.scenarios)] + [float]
+    a, b = (dataclasses.replace(obj, budget=f * rate) for f in (1.5, 3.0))
+    before = evaluate._cache_size()
+    va, vb = (float(evaluate(o, th, None, o.scenarios)) for o in (a, b))
+    assert evaluate._cache_size() == before + 1
+    assert va == pytest.approx(float(a(th)), rel=1e-12) and vb == pytest.approx(float(b(th)), rel=1e-12)
+    assert va > vb  # the tighter budget's barrier is the larger
+
+
+def test_traced_budget_barrier_is_the_constant_one():
+    """Bit for bit in float32, so a table tuned with the budget traced is the one tuned with it
+    as a constant; inf gives exactly 1, also where the rate is not finite."""
+    rate = jnp.asarray(np.random.default_rng(0).uniform(0.0, 0.3, 4096), jnp.float32)
+
+    def constant(r, b):  # the barrier as written before, with b a constant of the program
+        return jnp.where(r / b < 1.0, 1.0 - 0.05 * jnp.log1p(-jnp.minimum(r / b, 1.0 - 1e-6)), jnp.inf)
+
+    for b in (0.1, 0.3, 0.5, 2.0, float("inf")):
+        traced = jax.jit(jax.vmap(barrier, (0, None, None)), static_argnums=2)(rate, jnp.float32(b), 0.05)
+        const = jax.jit(jax.vmap(lambda r: constant(r, b)))(rate) if np.isfinite(b) else np.ones(4096, np.float32)
+        assert np.array_equal(np.asarray(traced), np.asarray(const))
+        assert np.array_equal(np.asarray(traced), np.asarray(jax.jit(jax.vmap(lambda r: barrier(r, b, 0.05)))(rate)))
+    assert float(barrier(jnp.float32(np.inf), float("inf"), 0.05)) == 1.0
+    assert float(barrier(jnp.float32(np.nan), float("inf"), 0.05)) == 1.0
+    assert np.isinf(float(barrier(jnp.float32(0.2), 0.1, 0.05)))
 
 
 def test_objective_from_metrics_is_the_objective_of_that_run():
@@ -317,6 +352,11 @@ class _Bowl:
         return self(theta, phi)
 
 
+# the descent passes its objective to jitted functions as an argument: a stand-in with no array
+# data is a static pytree (hashed by identity, so each instance compiles its own programs)
+jax.tree_util.register_static(_Bowl)
+
+
 def test_adam_early_stop_keeps_the_best_validated_theta():
     th0 = np.log([30.0, 31.0, 1.0, 100.0, 9.6e7])
     seen = []
@@ -339,6 +379,17 @@ def test_adam_runs_on_while_validation_improves():
                        val_every=1, progress=False)
     assert not any("stopped" in h for h in hist) and len(hist) == 21 and hist[-1]["validation_end"] == 1.0
     assert float(_Bowl()(jnp.asarray(th), 1e3)) < float(_Bowl()(jnp.asarray(th0), 1e3))
+
+
+def test_the_descent_step_compiles_once():
+    """The optimiser state keeps its types from the first step on, and the jitted step is shared
+    by descents with one setting: a second descent on the same objective compiles nothing."""
+    from tuning.optimize import _stepper
+
+    bowl, th0 = _Bowl(), np.log([30.0, 31.0, 1.0, 100.0, 9.6e7])
+    for _ in range(2):
+        descend(bowl, th0, 4, lr=0.123, estimator="pathwise", progress=False)
+        assert _stepper("adam", 0.123, 1.0, _Bowl.space)[1]._cache_size() == 1
 
 
 def test_no_step_is_taken_from_a_minimum():

@@ -19,8 +19,8 @@ import numpy as np
 
 import ehajax as eh
 
-from .objective import Objective, scenario_set, spread
-from .optimize import GRAD_MODES, grad_fn
+from .objective import Objective, evaluate, scenario_set, spread
+from .optimize import GRAD_MODES, grad_fn, value_and_grad
 from .space import Space
 from .sweep import xla_bytes
 from .tune import TuneSettings, conditions, training_config
@@ -318,7 +318,7 @@ GRAD_MEMORY = {"fwd": "jacfwd", "rev": "checkpoint"}
 def gradient_table(quick: bool, progress, B: int = 256) -> dict:
     """Gradient of the tuning objective (tanh law, smooth friction) in three modes vs forward.
 
-    The modes are the ones ``eha tune`` calls (:func:`tuning.optimize.grad_fn`), w.r.t. its 5
+    The modes are ``eha tune``'s transformations (:func:`tuning.optimize.grad_fn`), w.r.t. its 5
     parameters.  Times use a short run; peak memory is XLA's buffer assignment for the full
     1e5 steps × B (arguments + outputs + temporaries, compiled for one device so it is the
     whole footprint).
@@ -368,16 +368,19 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
     train = spread(train)
     space = Space(s.space, s.complex_pair, tune_phi=True)
     theta = jnp.asarray(space.theta(eh.paper_placed_gains().replace(phi=s.phi0, branch=s.branch)), jnp.float32)
-    compiled, cfgs = {}, {}
+    compiled, cfgs, calls = {}, {}, {}
     for mode in ("forward", *GRAD_MODES):
         cfgs[mode] = dataclasses.replace(training_config(s), checkpoint=mode == "rev")
         obj = Objective(space, train, cfgs[mode], s.weights, s.objective, switch="tanh", branch=s.branch, budget=budget)
-        of = lambda th, sc, obj=obj: obj.of_scenarios(th, None, sc)  # noqa: E731
-        compiled[mode] = (jax.jit(of) if mode == "forward" else grad_fn(of, mode)).lower(theta, train).compile()
-    best = _alternating({m: (lambda c=c: c(theta, train)) for m, c in compiled.items()}, rounds)
+        # the jitted functions eha tune's descent calls, the objective an argument
+        lowered = (evaluate.lower(obj, theta, None, train) if mode == "forward"
+                   else value_and_grad.lower(obj, theta, None, train, mode))
+        compiled[mode] = lowered.compile()
+        calls[mode] = functools.partial(compiled[mode], obj, theta, None, train)
+    best = _alternating(calls, rounds)
     modes = {m: {"run_s": best[m], "over_forward": best[m] / best["forward"],
                  "per_step": loop_kernels(compiled[m], cfgs[m])} for m in compiled}
-    grads = {m: np.asarray(compiled[m](theta, train)[1], np.float64) for m in GRAD_MODES}
+    grads = {m: np.asarray(calls[m]()[1], np.float64) for m in GRAD_MODES}
     ref = grads[s.grad_mode]
     for m in GRAD_MODES:  # the modes compute one gradient
         modes[m]["max_rel_diff_vs_default"] = float(np.max(np.abs(grads[m] - ref) / (np.abs(ref) + 1e-30)))

@@ -33,7 +33,7 @@ import numpy as np
 
 import ehajax as eh
 
-__all__ = ["Weights", "scenario_set", "costs", "cvar", "aggregate_costs", "chattering_rate", "barrier", "Objective", "spread",
+__all__ = ["Weights", "scenario_set", "costs", "cvar", "aggregate_costs", "chattering_rate", "barrier", "Objective", "evaluate", "spread",
            "AGGREGATES"]
 
 AGGREGATES = ("mean", "cvar", "mean_cvar", "max")
@@ -94,14 +94,16 @@ def chattering_rate(m: eh.Metrics, cfg: eh.SimConfig):
     return m.u_tv / cfg.T
 
 
-def barrier(rate, budget: float, mu: float):
+def barrier(rate, budget, mu: float):
     """Relative log barrier factor of the chattering budget (module docstring): 1 − μ·log(1 − r/b)
-    below the budget, +inf above it; 1 for ``budget = inf``."""
-    if not np.isfinite(budget):
-        return jnp.ones_like(rate)
-    x = rate / budget
+    below the budget, +inf above it; 1 for ``budget = inf``.  ``budget`` may be traced, so rows
+    that differ only in their budget share one compiled program (:func:`evaluate`)."""
+    # r·(1/b), not r/b: XLA rewrites a division by a constant as that product, so a traced budget
+    # gives the constant budget's value bit for bit (tests/test_tuning.py)
+    x = rate * (1.0 / jnp.asarray(budget, jnp.result_type(rate)))
     # jnp.minimum keeps the untaken branch finite, so where() does not leak a NaN gradient.
-    return jnp.where(x < 1.0, 1.0 - mu * jnp.log1p(-jnp.minimum(x, 1.0 - 1e-6)), jnp.inf)
+    inside = jnp.where(x < 1.0, 1.0 - mu * jnp.log1p(-jnp.minimum(x, 1.0 - 1e-6)), jnp.inf)
+    return jnp.where(budget == jnp.inf, 1.0, inside)  # no budget: 1 even where r is not finite
 
 
 def cvar(J, alpha: float):
@@ -126,29 +128,33 @@ def aggregate_costs(J, kind: str = "mean", alpha: float = 0.2, tau: float = 0.1)
     raise ValueError(f"objective must be one of {AGGREGATES}, got {kind!r}")
 
 
-@dataclasses.dataclass(frozen=True)
+@eh.pytree_dataclass
 class Objective:
-    """θ ↦ aggregated cost over a fixed scenario batch (pure; jit it, or use the methods).
+    """θ ↦ aggregated cost over a fixed scenario batch (pure; jit it, or use :func:`evaluate`).
 
     The gains are broadcast to the scenario batch before ``simulate_batch``, so reverse mode
     keeps per-scenario cotangents and reduces once (not at every step) and a population of θ
     (shape (P, 5)) runs as one batch of P·B scenarios.
+
+    A pytree: the scenario batch and the budget are its leaves, everything else is static, so
+    :func:`evaluate` and the descent's jitted functions compile once for all rows that differ
+    only in their budget or batch (the three tanh rows of a default ``eha tune``).
     """
 
-    space: object
+    space: object = eh.static_field()
     scenarios: eh.Scenario
-    config: eh.SimConfig
-    weights: Weights = Weights()
-    kind: str = "mean"
-    switch: str = "tanh"
-    branch: float = 0.0
+    config: eh.SimConfig = eh.static_field()
+    weights: Weights = eh.static_field(default=Weights())
+    kind: str = eh.static_field(default="mean")
+    switch: str = eh.static_field(default="tanh")
+    branch: float = eh.static_field(default=0.0)
     budget: float = float("inf")
-    mu: float = 0.05
-    alpha: float = 0.2  # the tail fraction of ``cvar`` and ``mean_cvar``
+    mu: float = eh.static_field(default=0.05)
+    alpha: float = eh.static_field(default=0.2)  # the tail fraction of ``cvar`` and ``mean_cvar``
     #: The last ``n_budget`` scenarios of the batch only measure the chattering budget; the cost
     #: aggregates the others.  0: every scenario counts for both (robust tuning: the budget on a
     #: fixed nominal batch, the cost on the step's drawn plants).
-    n_budget: int = 0
+    n_budget: int = eh.static_field(default=0)
 
     def __post_init__(self):
         if self.kind not in AGGREGATES:
@@ -164,25 +170,26 @@ class Objective:
     def n(self) -> int:
         return int(self.scenarios.chen0.shape[0])
 
-    def per_scenario(self, theta, phi=None):
-        """(J (…, B), metrics) for θ of shape (n,) or a population (P, n); ``phi`` is used only
-        when θ has no log φ entry."""
+    def per_scenario(self, theta, phi=None, scenarios=None):
+        """(J (…, B), metrics) for θ of shape (n,) or a population (P, n) on ``scenarios``
+        (default: the objective's own batch); ``phi`` is used only when θ has no log φ entry."""
+        sc = self.scenarios if scenarios is None else scenarios
+        n = int(sc.chen0.shape[0])
         theta = jnp.asarray(theta)
         pop = theta.shape[:-1]
         P = int(np.prod(pop)) if pop else 1
         g = self.space.gains(theta.reshape(P, -1), phi, self.switch, self.branch)
-        g = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.broadcast_to(a, (P,)), self.n), g)
+        g = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.broadcast_to(a, (P,)), n), g)
         sc = jax.tree_util.tree_map(
             lambda a, ax: a if ax is None else jnp.tile(a, (P,) + (1,) * (jnp.ndim(a) - 1)),
-            self.scenarios, eh.batch_in_axes(self.scenarios), is_leaf=lambda a: a is None)
+            sc, eh.batch_in_axes(sc), is_leaf=lambda a: a is None)
         m = eh.simulate_batch(g, sc, self.config).metrics
-        J = costs(m, self.config, self.weights).reshape(pop + (self.n,))
-        return J, jax.tree_util.tree_map(lambda a: a.reshape(pop + (self.n,)), m)
+        J = costs(m, self.config, self.weights).reshape(pop + (n,))
+        return J, jax.tree_util.tree_map(lambda a: a.reshape(pop + (n,)), m)
 
     def of_scenarios(self, theta, phi, scenarios):
-        """``self(θ, φ)`` on another batch: jit this with the batch as an argument, so a
-        sharded batch stays sharded (captured by a closure, it would be a constant on one device)."""
-        return dataclasses.replace(self, scenarios=scenarios)(theta, phi)
+        """``self(θ, φ)`` on another batch (same as ``self(θ, φ, scenarios)``)."""
+        return self(theta, phi, scenarios)
 
     def from_metrics(self, m: eh.Metrics):
         """The objective of one batch from its metrics (leaves of shape (B,)): what ``self(θ)``
@@ -193,12 +200,25 @@ class Objective:
             rate, J = rate[-self.n_budget:], J[: -self.n_budget]
         return aggregate_costs(J, self.kind, self.alpha) * barrier(jnp.mean(rate), self.budget, self.mu)
 
-    def __call__(self, theta, phi=None):
-        J, m = self.per_scenario(theta, phi)
+    def __call__(self, theta, phi=None, scenarios=None):
+        J, m = self.per_scenario(theta, phi, scenarios)
         if jnp.ndim(J) == 1:
             return self.from_metrics(m)
-        flat = jax.tree_util.tree_map(lambda a: a.reshape(-1, self.n), m)
+        flat = jax.tree_util.tree_map(lambda a: a.reshape(-1, J.shape[-1]), m)
         return jax.vmap(self.from_metrics)(flat).reshape(J.shape[:-1])
+
+
+@jax.jit
+def evaluate(objective, theta, phi, scenarios):
+    """Jitted ``objective.of_scenarios(θ, φ, scenarios)``.
+
+    ``objective`` is an argument, not a closure: an :class:`Objective` is a pytree whose budget
+    and batch are traced, so one compiled program serves every objective of the same structure
+    (each new closure compiled again: the 3 budget rows of a default ``eha tune`` compiled 62 s
+    together).  A sharded batch stays sharded.  Any other objective must be a pytree too
+    (``jax.tree_util.register_static`` for one with no array data).
+    """
+    return objective.of_scenarios(theta, phi, scenarios)
 
 
 def spread(scenarios: eh.Scenario) -> eh.Scenario:

@@ -1,13 +1,15 @@
 """Optimisers over θ: gradient descent with step acceptance (adam or L-BFGS, pathwise or
 Gaussian-smoothing gradients) and the cross-entropy method.
 
-Each takes an :class:`tuning.objective.Objective` and a start θ0 and returns ``(θ, history)``;
+Each takes an :class:`tuning.objective.Objective` (a pytree, passed to the jitted functions as an
+argument, so one compiled program serves every row of a table) and a start θ0 and returns ``(θ, history)``;
 ``history`` is a list of per-iteration dicts, also written as JSON lines by ``log`` when given.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 
@@ -19,11 +21,25 @@ from tqdm import tqdm
 
 import ehajax as eh
 
-__all__ = ["descend", "cem", "grad_fn", "Smoothing", "GRAD_MODES", "ESTIMATORS", "DESCENT"]
+from .objective import evaluate
+
+__all__ = ["descend", "cem", "grad_fn", "value_and_grad", "Smoothing", "GRAD_MODES", "ESTIMATORS", "DESCENT"]
 
 GRAD_MODES = ("fwd", "rev")
 ESTIMATORS = ("auto", "pathwise", "smoothing")
 DESCENT = ("adam", "sgd", "lbfgs")
+
+
+def _value_and_grad(f, mode: str):
+    """(value, gradient) of ``f(θ, *args)`` w.r.t. θ, unjitted (:func:`grad_fn`)."""
+    if mode == "fwd":
+        def vg(theta, *args):
+            jac, val = jax.jacfwd(lambda t: (f(t, *args),) * 2, has_aux=True)(theta)
+            return val, jac
+        return vg
+    if mode == "rev":
+        return jax.value_and_grad(f)
+    raise ValueError(f"grad mode must be one of {GRAD_MODES}, got {mode!r}")
 
 
 def grad_fn(objective, mode: str = "fwd"):
@@ -33,15 +49,42 @@ def grad_fn(objective, mode: str = "fwd"):
     trajectory); the value comes out of the same run as an auxiliary output, not a second
     forward pass.  ``rev``: ``jax.value_and_grad`` (use with ``SimConfig(checkpoint=True)``).
     """
-    if mode == "fwd":
-        def vg(theta, *args):
-            jac, val = jax.jacfwd(lambda t: (objective(t, *args),) * 2, has_aux=True)(theta)
-            return val, jac
-    elif mode == "rev":
-        vg = jax.value_and_grad(objective)
+    return jax.jit(_value_and_grad(objective, mode))
+
+
+@functools.partial(jax.jit, static_argnames="mode")
+def value_and_grad(objective, theta, phi, scenarios, mode: str = "fwd"):
+    """:func:`grad_fn` of ``objective.of_scenarios(·, φ, scenarios)`` with the objective as an
+    argument (a pytree, as in :func:`tuning.objective.evaluate`): compiled once per structure."""
+    return _value_and_grad(lambda t: objective.of_scenarios(t, phi, scenarios), mode)(theta)
+
+
+def _line_value(theta, *, objective, phi, scenarios):
+    # the line search's value_fn: optax passes it the keyword arguments named in its signature
+    return evaluate(objective, theta, phi, scenarios)
+
+
+@functools.lru_cache(maxsize=None)
+def _stepper(method: str, lr: float, clip: float, space):
+    """The optimiser and its jitted step for one setting, shared by every descent with it (a
+    new jit per call compiled the same step again for each row)."""
+    if method == "lbfgs":
+        opt = optax.lbfgs()
     else:
-        raise ValueError(f"grad mode must be one of {GRAD_MODES}, got {mode!r}")
-    return jax.jit(vg)
+        base = optax.adam(lr) if method == "adam" else optax.sgd(lr)
+        opt = optax.chain(optax.clip_by_global_norm(clip), base, _linesearch())
+
+    @jax.jit
+    def update(g, state, theta, v, objective, phi, scenarios):
+        upd, state = opt.update(g, state, theta, value=v, grad=g, value_fn=_line_value, objective=objective,
+                                phi=phi, scenarios=scenarios)
+        # θ keeps its dtype (with x64 on, the float64 bounds of clip would promote it, and the next
+        # step would compile again)
+        step = optax.apply_updates(theta, upd).astype(theta.dtype)
+        trial = space.clip(step).astype(theta.dtype)
+        return trial, jnp.any(trial != step), state
+
+    return opt, update
 
 
 def _record(history, log, row):
@@ -130,6 +173,10 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     ``objective.scenarios``: the value and gradient at θ, the line search and the acceptance test
     of that step all run on it (common random numbers), so a step is accepted when it improves
     on the current θ over that step's draw.
+    ``objective`` is passed to the jitted functions as an argument (:func:`tuning.objective.evaluate`):
+    an :class:`~tuning.objective.Objective`, or another pytree with ``of_scenarios``, ``space``,
+    ``scenarios``, ``switch``, ``budget``, ``n`` and ``config``.  Descents whose objectives share
+    a structure (the rows of one ``eha tune``) share their compiled programs.
     Returns ``(θ, history)``.
     """
     if method not in DESCENT:
@@ -138,30 +185,21 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     space = objective.space
     sc = objective.scenarios
-    of = lambda th, scenarios: objective.of_scenarios(th, phi, scenarios)  # noqa: E731
-    value = jax.jit(of)
+    value = lambda th, scenarios: evaluate(objective, th, phi, scenarios)  # noqa: E731
     f_pop = lambda pop: value(pop, sc)  # noqa: E731
     if method == "lbfgs":
-        estimator = "pathwise"
-        vg = jax.jit(jax.value_and_grad(of))
-        opt = optax.lbfgs()
-    else:
-        vg = grad_fn(of, grad_mode)
-        base = optax.adam(lr) if method == "adam" else optax.sgd(lr)
-        opt = optax.chain(optax.clip_by_global_norm(clip), base, _linesearch())
+        estimator, grad_mode = "pathwise", "rev"
+    vg = lambda th, scenarios: value_and_grad(objective, th, phi, scenarios, grad_mode)  # noqa: E731
+    opt, update = _stepper(method, float(lr), float(clip), space)
     if estimator == "auto" and (objective.switch == "sign" or (np.isfinite(objective.budget) and not objective.branch)):
         estimator = "smoothing"
 
-    @jax.jit
-    def update(g, state, theta, v, scenarios):
-        upd, state = opt.update(g, state, theta, value=v, grad=g, value_fn=value, scenarios=scenarios)
-        step = optax.apply_updates(theta, upd)
-        trial = space.clip(step)
-        return trial, jnp.any(trial != step), state
-
     rng = np.random.default_rng(smoothing.seed)
     theta = jnp.asarray(theta0, jnp.float32)
-    state = opt.init(theta)
+    # strong types throughout: the line search's initial step count is a weak int, its updated one
+    # is not, so the step compiled a second time on its second call (measured, 3.4 s a descent)
+    state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.result_type(a)), opt.init(theta))
+    theta, state = eh.replicated_like((theta, state), sc)  # placed as the step returns them
     history = []
     best_theta, best_val, bad = theta, np.inf, 0
     rejected_last, n_rejected = False, 0
@@ -212,7 +250,7 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
                 best_theta, best_val, bad = theta, v, 0
             else:
                 bad += 1
-        trial, clipped, state = update(jnp.asarray(g, jnp.float32), state, theta, jnp.float32(val), sc)
+        trial, clipped, state = update(jnp.asarray(g, jnp.float32), state, theta, jnp.float32(val), objective, phi, sc)
         # the line search's own value at its point, unless space.clip moved it (one forward run saved)
         ls_value = getattr(state[-1], "value", None)
         v_trial = float(value(trial, sc) if bool(clipped) or ls_value is None else ls_value)
@@ -262,7 +300,7 @@ def cem(objective, theta0, phi: float, generations: int, population: int = 32, e
     """
     space = objective.space
     rng = np.random.default_rng(seed)
-    f = jax.jit(lambda th, sc: objective.of_scenarios(th, phi, sc))
+    f = lambda th, sc: evaluate(objective, th, phi, sc)  # noqa: E731
     mean = np.asarray(theta0, np.float64)
     std = np.full_like(mean, sigma0)
     lo, hi = space.lower, space.upper

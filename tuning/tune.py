@@ -29,18 +29,20 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import subprocess
 import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import ehajax as eh
 
 from .io import atomic_write_json, atomic_write_text
-from .objective import Objective, Weights, scenario_set, spread
+from .objective import Objective, Weights, evaluate, scenario_set, spread
 from .robust import failure_summary, plant_batch, with_budget_batch
 from .optimize import ESTIMATORS, Smoothing, cem, descend
 from .space import Space
@@ -207,14 +209,22 @@ def _feasible_start(obj: Objective, theta: np.ndarray, say) -> np.ndarray:
     """θ with the layer widened (k4/φ divided by 3 at a time) until it meets the budget."""
     if not obj.space.tune_phi:
         return theta
-    f = jax.jit(obj.of_scenarios)
     th = np.array(theta, np.float64)
     for _ in range(12):
-        if np.isfinite(float(f(th, None, obj.scenarios))):
+        # placed as the descent's θ, so the descent reuses this program
+        if np.isfinite(float(evaluate(obj, eh.replicated_like(jnp.asarray(th, jnp.float32), obj.scenarios), None,
+                                      obj.scenarios))):
             return th
         th[-1] -= np.log(3.0)
     say(f"  warning: no start within the {obj.budget:g} A/s budget down to k4/phi = {np.exp(th[-1]):.3g}")
     return th
+
+
+@functools.partial(jax.jit, static_argnames=("space", "law", "branch", "cfg"))
+def _growth(theta, probe, space, law, branch, cfg):
+    """Tangent-growth rates [1/s] of the gains at θ on the probe batch (the descent's ``growth``),
+    jitted once for every row with the same law, not once per row."""
+    return eh.tangent_growth(space.gains(theta, None, law, branch), probe, cfg)
 
 
 def training_config(s: TuneSettings) -> eh.SimConfig:
@@ -319,11 +329,9 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
             # barrier, a validation split just over the budget is +inf, never improves, and stopped the
             # descent early while its training objective was still falling (measured)
             val_obj = dataclasses.replace(obj, scenarios=val, config=eval_cfg, budget=float("inf"), n_budget=0)
-            val_jit = jax.jit(val_obj.of_scenarios)
             n_law = len(space.names)  # the surrogate's θ ends with one more entry, log(k4/φ)
-            validate = lambda th, v=val_jit, vo=val_obj, n=n_law: v(th[:n], None, vo.scenarios)  # noqa: E731
-            grow = jax.jit(lambda th, space=d_space, law=d_law, b=d_branch: eh.tangent_growth(
-                space.gains(th, None, law, b), probe, eval_cfg))
+            validate = lambda th, vo=val_obj, n=n_law: evaluate(vo, th[:n], None, vo.scenarios)  # noqa: E731
+            grow = functools.partial(_growth, probe=probe, space=d_space, law=d_law, branch=d_branch, cfg=eval_cfg)
             tag = f"b={_budget_label(budget)}"
 
             def tagged(row, ci=ci, tag=tag):

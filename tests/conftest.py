@@ -7,11 +7,15 @@ compiles, 60 of its 120 s).  Every program is still compiled once per session.
 """
 
 import atexit
+import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
@@ -23,3 +27,16 @@ for _name, _value in {"jax_compilation_cache_dir": _CACHE, "jax_persistent_cache
                       "jax_persistent_cache_min_entry_size_bytes": 0}.items():
     jax.config.update(_name, _value)
     os.environ[_name.upper()] = str(_value)
+
+
+@pytest.fixture
+def on_host_devices():
+    """``run(n_dev, script)``: ``script`` in a fresh Python with ``n_dev`` forced host CPU devices
+    (a device count is fixed once JAX starts, so not in this process); its last line of stdout,
+    parsed as JSON."""
+    def run(n_dev: int, script: str):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}", "JAX_PLATFORMS": "cpu"}
+        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    return run

@@ -1,10 +1,5 @@
 """Sharding the scenario axis: pad/shard helpers, and 1 device vs 2 forced host devices."""
 
-import json
-import os
-import subprocess
-import sys
-
 import jax.numpy as jnp
 import pytest
 
@@ -38,20 +33,14 @@ print(json.dumps(out))
 """
 
 
-def _run(n_dev, script=SCRIPT):
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}", "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def test_inputs_placed_like_the_outputs_compile_once():
+def test_inputs_placed_like_the_outputs_compile_once(on_host_devices):
     """On 2 devices a step fed its own output compiles twice from a host θ, once from a θ
     replicated over the batch's mesh; an unsharded batch leaves θ as it is."""
-    assert _run(2, LOOP) == {"False": 2, "True": 1, "plain": True}
+    assert on_host_devices(2, LOOP) == {"False": 2, "True": 1, "plain": True}
 
 
-def test_one_and_two_host_devices_give_identical_results():
-    a, b = _run(1), _run(2)
+def test_one_and_two_host_devices_give_identical_results(on_host_devices):
+    a, b = on_host_devices(1, SCRIPT), on_host_devices(2, SCRIPT)
     assert (a["devices"], b["devices"]) == (1, 2)
     assert a["rms"] == b["rms"]
 

@@ -179,13 +179,17 @@ class Objective:
         pop = theta.shape[:-1]
         P = int(np.prod(pop)) if pop else 1
         g = self.space.gains(theta.reshape(P, -1), phi, self.switch, self.branch)
-        g = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.broadcast_to(a, (P,)), n), g)
-        sc = jax.tree_util.tree_map(
-            lambda a, ax: a if ax is None else jnp.tile(a, (P,) + (1,) * (jnp.ndim(a) - 1)),
-            sc, eh.batch_in_axes(sc), is_leaf=lambda a: a is None)
+        # Scenario-major: trajectory s·P + p is scenario s under θ_p.  A batch sharded over the
+        # scenario axis then stays sharded (each device runs its scenarios for the whole
+        # population); θ-major (np.tile of the batch) could not be split like its input, so XLA
+        # replicated it and every device ran the whole population (a CEM generation, a smoothing
+        # estimate) on its own.
+        g = jax.tree_util.tree_map(lambda a: jnp.tile(jnp.broadcast_to(a, (P,)), n), g)
+        sc = jax.tree_util.tree_map(lambda a, ax: a if ax is None else jnp.repeat(a, P, axis=0),
+                                    sc, eh.batch_in_axes(sc), is_leaf=lambda a: a is None)
         m = eh.simulate_batch(g, sc, self.config).metrics
-        J = costs(m, self.config, self.weights).reshape(pop + (n,))
-        return J, jax.tree_util.tree_map(lambda a: a.reshape(pop + (n,)), m)
+        J = costs(m, self.config, self.weights)  # on the flat batch: fused as for one θ
+        return jax.tree_util.tree_map(lambda a: a.reshape(n, P).T.reshape(pop + (n,)), (J, m))
 
     def of_scenarios(self, theta, phi, scenarios):
         """``self(θ, φ)`` on another batch (same as ``self(θ, φ, scenarios)``)."""

@@ -259,7 +259,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
     spec = load_spec(s.uncertainty) if s.uncertainty is not None else None
     if spec is not None:  # drawn plants, checked under the spec's own digital setting (noise, disturbance, 1e-5 s)
         drawn_cfg = dataclasses.replace(spec.digital.sim_config(s.heldout_T), u_max=s.u_max, delay=s.delay)
-        drawn = plant_batch(spec, s.heldout_plants, s.seed, "heldout", pool=s.heldout_segments, chen=chen)
+        drawn = spread(plant_batch(spec, s.heldout_plants, s.seed, "heldout", pool=s.heldout_segments, chen=chen))
 
         def on_drawn_plants(g):
             return failure_summary(eh.simulate_batch(g, drawn, drawn_cfg).metrics, spec.failure_rms_mm)
@@ -292,7 +292,8 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         ho_M = heldout_M(lo, hi, s.heldout_n_M, s.seed + ci, cond["train_M"])
         held, held_info = scenario_set(s.heldout_segments, s.seed, "heldout", ho_M, plant=plant, friction=friction,
                                        chen=chen)
-        train, val = spread(train), spread(val)
+        # every batch over every device (each was on one core but the training and validation splits)
+        train, val, probe, held = spread(train), spread(val), spread(probe), spread(held)
         say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {train.chen0.shape[0]} training scenarios ({what}), "
             f"{len(held_info['M'])} held-out, method {s.method}")
         results, on_drawn = {}, {}

@@ -204,6 +204,8 @@ def test_bench_times_the_gradient_on_the_default_tuning_problem():
     for m in ("fwd", "rev"):
         assert t["modes"][m]["over_forward"] > 1 and t["modes"][m]["max_rel_diff_vs_default"] < 1e-3
         assert t["modes"][m]["per_step"]["kernels"] > t["modes"]["forward"]["per_step"]["kernels"]
+    p = t["population"]  # a CEM generation of the default population, as one batch
+    assert p["trajectories"] == s.population * t["batch"] and p["ns_per_traj_step"] > 0
 
 
 def test_bench_batches_cycle_a_pool_of_starts(monkeypatch):

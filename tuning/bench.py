@@ -386,9 +386,21 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
         modes[m]["max_rel_diff_vs_default"] = float(np.max(np.abs(grads[m] - ref) / (np.abs(ref) + 1e-30)))
     progress("default tuning problem: " + ", ".join(f"{m} {v['over_forward']:.2f}x" for m, v in modes.items()))
     cfg = cfgs["forward"]
-    return {"default_mode": s.grad_mode, "budget": budget, "batch": int(train.chen0.shape[0]), "T": cfg.T,
-            "dt": cfg.dt, "control_every": cfg.control_every, "steps": cfg.n_steps, "friction": cfg.friction,
-            "parameters": list(space.names), "modes": modes}
+    B, n = int(train.chen0.shape[0]), cfg.n_steps
+    # a CEM generation: the whole population in one batch of P·B trajectories (best of 3)
+    pop = jnp.asarray(np.asarray(theta) + 0.1 * np.random.default_rng(0).standard_normal((s.population, theta.size)),
+                      jnp.float32)
+    obj = Objective(space, train, cfg, s.weights, s.objective, switch="tanh", branch=s.branch, budget=budget)
+    gen = evaluate.lower(obj, pop, None, train).compile()
+    gen_s = _best(lambda: gen(obj, pop, None, train), 3)
+    population = {"population": s.population, "trajectories": s.population * B, "run_s": gen_s,
+                  "ns_per_traj_step": 1e9 * gen_s / (s.population * B * n),
+                  "one_theta_ns_per_traj_step": 1e9 * best["forward"] / (B * n)}
+    progress(f"a CEM generation of {s.population}: {gen_s:.2f} s, {population['ns_per_traj_step']:.1f} ns/traj-step "
+             f"(one θ: {population['one_theta_ns_per_traj_step']:.1f})")
+    return {"default_mode": s.grad_mode, "budget": budget, "batch": B, "T": cfg.T,
+            "dt": cfg.dt, "control_every": cfg.control_every, "steps": n, "friction": cfg.friction,
+            "parameters": list(space.names), "modes": modes, "population": population}
 
 
 def baselines(quick: bool, progress) -> dict:
@@ -597,6 +609,11 @@ def markdown(r: dict) -> str:
                          f"{v.get('max_rel_diff_vs_default', float('nan')):.1e} | {_per_step(v)} |")
         lines += ["", f"Best mode of the {g['batch']}-trajectory table before this one: `{r['best_long_grad_mode']}`, "
                   f"{r['best_long_grad_over_forward']:.2f}× forward."]
+        p = t.get("population")
+        if p:
+            lines += ["", f"A CEM generation on this problem ({p['population']} θ × {t['batch']} scenarios, one batch of "
+                      f"{p['trajectories']}): {p['run_s']:.2f} s, {p['ns_per_traj_step']:.1f} ns / traj-step, against "
+                      f"{p['one_theta_ns_per_traj_step']:.1f} for one θ's {t['batch']}."]
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",
               "|---|---|---|",

@@ -430,6 +430,18 @@ def test_no_step_is_taken_from_a_minimum():
         assert all(h["trial_objective"] > 0 for h in hist if not h["accepted"])
 
 
+def test_compiling_counts_xla_compile_seconds_inside_its_block():
+    from tuning.compare import compiling
+
+    c = float(np.random.default_rng().uniform(1, 2))  # a program no cache has seen
+    f = jax.jit(lambda x: jnp.sin(x * c) + c)
+    with compiling() as first:
+        f(jnp.ones(7)).block_until_ready()
+    with compiling() as again:  # compiled already
+        f(jnp.ones(7)).block_until_ready()
+    assert first["s"] > 0 and again["s"] == 0
+
+
 def test_methods_table_compares_what_each_method_reached(tmp_path):
     from tuning.compare import compare
 
@@ -440,6 +452,7 @@ def test_methods_table_compares_what_each_method_reached(tmp_path):
     assert [r["method"] for r in rows] == ["cem", "adam (auto gradients, the default)"]
     assert rows[0]["traj_s"] == pytest.approx(2 * 4 * 3 * 0.02) and rows[0]["descent_steps"] == 0
     assert rows[1]["traj_s"] >= 2 * 3 * 0.02 and rows[1]["descent_steps"] >= 1
+    assert all(0 <= r["compile_s"] < r["wall_s"] for r in rows)
     text = (tmp_path / "methods.md").read_text()
     assert "| cem | 2 |" in text and (tmp_path / "cem" / "gains.json").exists()
     # gradient-only, the sign row descends the tanh surrogate (θ ends with log(k4/φ)) and exports the sign law

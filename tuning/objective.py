@@ -181,7 +181,7 @@ class Objective:
         g = self.space.gains(theta.reshape(P, -1), phi, self.switch, self.branch)
         # Scenario-major: trajectory s·P + p is scenario s under θ_p.  A batch sharded over the
         # scenario axis then stays sharded (each device runs its scenarios for the whole
-        # population); θ-major (np.tile of the batch) could not be split like its input, so XLA
+        # population); θ-major (the batch tiled P times) could not be split like its input, so XLA
         # replicated it and every device ran the whole population (a CEM generation, a smoothing
         # estimate) on its own.
         g = jax.tree_util.tree_map(lambda a: jnp.tile(jnp.broadcast_to(a, (P,)), n), g)

@@ -292,7 +292,7 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         ho_M = heldout_M(lo, hi, s.heldout_n_M, s.seed + ci, cond["train_M"])
         held, held_info = scenario_set(s.heldout_segments, s.seed, "heldout", ho_M, plant=plant, friction=friction,
                                        chen=chen)
-        # every batch over every device (each was on one core but the training and validation splits)
+        # every batch over every device (the held-out and probe batches had each run on one core)
         train, val, probe, held = spread(train), spread(val), spread(probe), spread(held)
         say(f"condition {ci}: M in [{lo:g}, {hi:g}] N, {train.chen0.shape[0]} training scenarios ({what}), "
             f"{len(held_info['M'])} held-out, method {s.method}")

@@ -254,8 +254,11 @@ def test_distributed_without_a_cluster_is_a_clear_error(tmp_path):
 
 def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
     """The runner batches every table of a switch law with its sensitivity runs (gains per
-    trajectory) into one simulator call; each table's metrics and elasticities equal those of its
-    own calls with shared gains."""
+    trajectory) into one simulator call.  Each table's metrics equal those of its own call with
+    its gains per trajectory, bit for bit, and those of its own call with shared gains to float32
+    rounding: XLA simplifies scalar (shared) arithmetic differently (the tuned tanh row of one
+    `make run` differed by 5e-7 relative in RMS, the sign rows not at all).  The elasticities
+    match those of separate ±5 % runs."""
     import ehajax as eh
     from tuning.sweep import SENS_GAINS, SweepSettings, _Runner, _scaled, per_sample
     from tuning.uncertainty import load_spec
@@ -274,10 +277,13 @@ def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
     for k, v in out.items():
         np.testing.assert_array_equal(split[k], v, err_msg=k)
     sim = lambda g, idx: per_sample(runner._sim(g, runner.scenarios(idx)), sp.segments, sp.length)  # noqa: E731
+    n = eh.batch_size(runner.scenarios(np.arange(4)))
     for j, src in enumerate(sources):
-        alone = sim(src.gains, np.arange(4))
+        own = sim(jax.tree_util.tree_map(lambda v: np.full(n, v, np.float64), src.gains), np.arange(4))
+        shared = sim(src.gains, np.arange(4))
         for k in ("rms_mm", "max_err_mm", "u_tv_per_s"):
-            np.testing.assert_array_equal(out[f"t{j}_{k}"], alone[k], err_msg=k)
+            np.testing.assert_array_equal(out[f"t{j}_{k}"], own[k], err_msg=k)
+            np.testing.assert_allclose(out[f"t{j}_{k}"], shared[k], rtol=1e-5, err_msg=k)
         up, dn = (sim(_scaled(src.gains, "k3", f), np.arange(2))["rms_mm"] for f in (1.05, 0.95))
         e = (np.log(up) - np.log(dn)) / (np.log1p(0.05) - np.log1p(-0.05))
         np.testing.assert_allclose(out[f"t{j}_elasticity"][:2, SENS_GAINS.index("k3")], e, rtol=1e-4, atol=1e-6)

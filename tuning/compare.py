@@ -4,7 +4,7 @@ Each method tunes the same row (one chattering budget, the default training prob
 paper's placed design) into ``OUT/<method>/`` with ``eha tune``'s own code, and the table
 compares what each reached on the held-out set against what it cost: wall time and primal
 trajectory-seconds simulated (a CEM generation is P·B runs; a smoothing estimate 2N + 1; a
-pathwise jacfwd pass counts once although its 6 tangents make it about 6-7x a forward run; line
+pathwise jacfwd pass counts once although its 6 tangents make it about 4x a forward run on this problem; line
 search trials count once each).
 """
 

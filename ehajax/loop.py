@@ -508,7 +508,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))
         e = jnp.where(diverged, e, y_new[0] - r)
         k = k + 1
-        acc = acc.step(k * dt, e, jnp.abs(_load_pressure(y_new)) / sc.plant.Ps,
+        acc = acc.step(k * dt, e, jnp.abs(_load_pressure(y_new)), sc.plant.Ps,
                        cfg.pressure_margin, diverged, y_new[0], y_new[2:4] if n_plant == N_PHYSICAL else None)
         return (y_new, k, e, acc, (u, e_noise, c, sincos)), None
 
@@ -549,7 +549,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     carry0 = (ys0[:-3], ys0[-3:], ref0, jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
               Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL))
     (*_, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
-    metrics = acc.finish(cfg.n_steps, cfg.dt)
+    metrics = acc.finish(cfg.n_steps, cfg.dt, sc.plant.Ps)
     traj = None
     if cfg.record_every:
         ys, ks = rec

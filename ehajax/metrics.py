@@ -57,11 +57,17 @@ class Accumulator:
         p = (jnp.full((), jnp.inf, dtype), jnp.full((), -jnp.inf, dtype)) if pressures else (None, None)
         return Accumulator(z, z, z, z, z, z, z, z, z, jnp.zeros((), bool), z, *p)
 
-    def step(self, t, e, x3_ratio, x3_margin, diverged, x1=0.0, pressures=None) -> "Accumulator":
-        """Add one plant step: time t [s], error e [m], |x3|/Ps and its allowed bound, divergence,
-        piston position x1 [m] and, on the physical plant, the chamber pressures (P1, P2) [Pa]."""
+    def step(self, t, e, x3, Ps, x3_margin, diverged, x1=0.0, pressures=None) -> "Accumulator":
+        """Add one plant step: time t [s], error e [m], |x3| and Ps [Pa], the allowed |x3|/Ps,
+        divergence, piston position x1 [m] and, on the physical plant, the chamber pressures
+        (P1, P2) [Pa].
+
+        ``max_x3`` keeps max |x3| [Pa], divided by Ps in :meth:`finish`: the same number as the
+        max of |x3|/Ps (rounding a quotient is monotone in its numerator), and the divide is then
+        part of the one sum that needs |x3|/Ps (XLA:CPU stored the shared quotient in a kernel of
+        its own, one more per plant step)."""
         ae = jnp.abs(e)
-        over = jnp.maximum(x3_ratio - x3_margin, 0.0)
+        over = jnp.maximum(x3 / Ps - x3_margin, 0.0)
         if pressures is not None:
             lo, hi = jnp.minimum(*pressures), jnp.maximum(*pressures)
             extra = {"min_p": jnp.minimum(self.min_p, lo), "max_p": jnp.maximum(self.max_p, hi)}
@@ -74,7 +80,7 @@ class Accumulator:
             sum_e2=self.sum_e2 + e * e,
             max_e=jnp.maximum(self.max_e, ae),
             sum_te=self.sum_te + t * ae,
-            max_x3=jnp.maximum(self.max_x3, x3_ratio),
+            max_x3=jnp.maximum(self.max_x3, x3),
             sum_x3_over2=self.sum_x3_over2 + over * over,
             diverged=diverged,
         )
@@ -90,7 +96,7 @@ class Accumulator:
             sum_u_over2=self.sum_u_over2 + n * u_over * u_over,
         )
 
-    def finish(self, n_steps: int, dt: float) -> "Metrics":
+    def finish(self, n_steps: int, dt: float, Ps) -> "Metrics":
         mse = self.sum_e2 / n_steps
         return Metrics(
             rms_error=jnp.sqrt(mse),
@@ -99,7 +105,7 @@ class Accumulator:
             itae=self.sum_te * dt,
             u_rms=jnp.sqrt(self.sum_u2 / n_steps),
             u_tv=self.tv_u,
-            max_x3_over_Ps=self.max_x3,
+            max_x3_over_Ps=self.max_x3 / Ps,
             frac_u_limit=self.n_limit / n_steps,
             u_over_ms=self.sum_u_over2 / n_steps,
             x3_over_ms=self.sum_x3_over2 / n_steps,

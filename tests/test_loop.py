@@ -418,3 +418,15 @@ def test_unroll_does_not_change_results_and_must_divide_the_period():
     np.testing.assert_allclose(float(b.mse), float(a.mse), rtol=1e-12)
     with pytest.raises(ValueError, match="unroll"):
         SimConfig(control_every=10, unroll=3)
+
+
+def test_max_pressure_ratio_is_the_max_of_the_step_ratios_bit_for_bit():
+    # The loop keeps max |x3| and divides by Ps once at the end; rounding a quotient is monotone
+    # in its numerator, so that is exactly the max over the steps of the rounded |x3|/Ps.
+    g = paper_placed_gains()
+    sc = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(M=500.0))
+    r = simulate(g, sc, SimConfig(T=0.02, dt=1e-5, dtype="float32", record_every=1, friction="hard"))
+    x3 = np.asarray(r.trajectory.x[1:, 2], np.float32)
+    ratio = np.abs(x3) / np.float32(sc.plant.Ps)
+    assert ratio.dtype == np.float32 and np.asarray(r.metrics.max_x3_over_Ps).dtype == np.float32
+    assert np.asarray(r.metrics.max_x3_over_Ps) == ratio.max()

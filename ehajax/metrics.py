@@ -42,7 +42,7 @@ class Accumulator:
     sum_te: float
     sum_u2: float
     tv_u: float
-    max_x3: float
+    max_x3: float  # max |x3| [Pa]; finish() divides it by Ps
     n_limit: float
     sum_u_over2: float
     sum_x3_over2: float

@@ -56,6 +56,8 @@ from .sensor import MeasurementNoise
 from ._tree import pytree_dataclass, static_field
 from .plant import (
     FRICTION_MODES,
+    at_least,
+    between,
     RADICAND_FLOOR,
     design_field,
     flow_root,

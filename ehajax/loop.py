@@ -32,7 +32,7 @@ from .metrics import Accumulator, Metrics
 from .params import FrictionParams, PlantParams
 from .physical import N_PHYSICAL, HydraulicParams, centre_state, physical_rates, relieve
 from .sensor import MeasurementNoise
-from .plant import FRICTION_MODES, simulation_rates
+from .plant import FRICTION_MODES, at_least, between, simulation_rates
 from .reference import ChenParams, chen_rates, pick_axis, reference_derivatives
 
 __all__ = [
@@ -385,7 +385,7 @@ def _controller(y, ref, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
                    sc.plant if sc.model is None else sc.model, g)
     if cfg.u_max is None:
         return u, s, jnp.zeros_like(u)
-    return jnp.clip(u, -cfg.u_max, cfg.u_max), s, jnp.maximum(jnp.abs(u) - cfg.u_max, 0.0)
+    return between(u, -cfg.u_max, cfg.u_max), s, at_least(jnp.abs(u) - cfg.u_max, 0.0)
 
 
 def _reference(X, sc: Scenario):

@@ -15,6 +15,8 @@ __all__ = [
     "FRICTION_MODES",
     "friction_force",
     "flow_root",
+    "at_least",
+    "between",
     "simulation_field",
     "simulation_rates",
     "design_field",
@@ -45,17 +47,30 @@ def friction_force(v, f_applied, fr: FrictionParams, mode: str):
         return jnp.zeros_like(v)
     if mode == "hard":
         slip = jnp.sign(v) * _stribeck(v, fr)
-        stick = jnp.clip(f_applied, -fr.Fs, fr.Fs)
+        stick = between(f_applied, -fr.Fs, fr.Fs)
         return jnp.where(jnp.abs(v) < fr.dv, stick, slip)
     if mode == "smooth":
         return jnp.tanh(v / fr.v_smooth) * _stribeck(v, fr)
     raise ValueError(f"friction mode must be one of {FRICTION_MODES}, got {mode!r}")
 
 
+def at_least(x, lo):
+    """``max(x, lo)`` written as a select: the same values for x not NaN (a NaN x gives lo), and
+    a select for derivative.  ``jnp.maximum``'s derivative splits a tie half and half with a
+    divide, which XLA:CPU keeps in a kernel of its own in a forward-mode gradient (5 of the 72
+    kernels per plant step of ``eha tune``'s default ``jacfwd``)."""
+    return jnp.where(x > lo, x, lo)
+
+
+def between(x, lo, hi):
+    """``clip(x, lo, hi)`` as selects (see :func:`at_least`)."""
+    return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
+
+
 def flow_root(x3, x4, p: PlantParams):
     """``√(Ps − sgn(x4)·x3)`` [√Pa] of eq (6), with the radicand floored at 1e-6·Ps."""
     rad = p.Ps - jnp.sign(x4) * x3
-    return jnp.sqrt(jnp.maximum(rad, RADICAND_FLOOR * p.Ps))
+    return jnp.sqrt(at_least(rad, RADICAND_FLOOR * p.Ps))
 
 
 def _mechanics(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M=None):

@@ -81,3 +81,22 @@ def test_radicand_clamp_keeps_value_and_gradient_finite():
     # sgn(x4) selects the branch: √(Ps − x3) for x4 > 0, √(Ps + x3) for x4 < 0.
     assert flow_root(2e6, 0.01, P) == pytest.approx(np.sqrt(P.Ps - 2e6))
     assert flow_root(2e6, -0.01, P) == pytest.approx(np.sqrt(P.Ps + 2e6))
+
+
+def test_at_least_and_between_are_maximum_and_clip_with_a_select_for_derivative():
+    from ehajax import at_least, between
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(0, 2, 200), [-1.0, 1.0, 0.0, np.inf, -np.inf]]).astype(np.float32)
+    np.testing.assert_array_equal(at_least(x, np.float32(-1.0)), np.maximum(x, np.float32(-1.0)))
+    np.testing.assert_array_equal(between(x, np.float32(-1.0), np.float32(1.0)), np.clip(x, -1.0, 1.0))
+    # away from the bounds the derivative is 1 inside, 0 where clipped, as jnp.maximum's / clip's
+    xs = jnp.asarray(x[np.abs(np.abs(x) - 1) > 1e-3][:200])
+    d = jax.vmap(jax.grad(lambda v: between(v, -1.0, 1.0)))(xs)
+    np.testing.assert_array_equal(d, jax.vmap(jax.grad(lambda v: jnp.clip(v, -1.0, 1.0)))(xs))
+    # the point: their forward-mode derivative has no divide (jnp.maximum's splits ties by one)
+    def prims(f):
+        jaxpr = jax.make_jaxpr(lambda v, t: jax.jvp(f, (v,), (t,)))(1.0, 1.0)
+        return {str(e.primitive) for e in jaxpr.jaxpr.eqns}
+    assert "div" in prims(lambda v: jnp.maximum(v, 0.5))
+    assert "div" not in prims(lambda v: at_least(v, 0.5)) and "div" not in prims(lambda v: between(v, 0.0, 0.5))

@@ -29,7 +29,11 @@ RADICAND_FLOOR = 1e-6
 
 
 def _stribeck(v, fr: FrictionParams):
-    return fr.Fc + (fr.Fs - fr.Fc) * jnp.exp(-((v / fr.vs) ** 2))
+    # v·(1/vs), not v/vs: the quotient feeds the exponential and, in a forward-mode gradient, its
+    # derivative, so XLA:CPU stored it in a kernel of its own at every RK4 stage (4 of the 67
+    # kernels per plant step of `eha tune`'s default jacfwd); 1/vs is one scalar per run
+    w = v * (1.0 / fr.vs)
+    return fr.Fc + (fr.Fs - fr.Fc) * jnp.exp(-(w * w))
 
 
 def friction_force(v, f_applied, fr: FrictionParams, mode: str):

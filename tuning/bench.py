@@ -145,7 +145,7 @@ def _timed(g, sc, cfg, repeats: int = 3) -> dict:
     t = _best(lambda: compiled(g, sc), repeats)
     steps = B * cfg.n_steps
     return {
-        "batch": B, "dtype": cfg.dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t,
+        "batch": B, "dtype": cfg.dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t, "repeats": repeats,
         "ns_per_traj_step": 1e9 * t / steps, "traj_steps_per_s": steps / t,
         "traj_s_per_s": steps * cfg.dt / t, "xla_mem_mib": mem / 2**20, "per_step": loop_kernels(compiled, cfg),
     }
@@ -166,16 +166,21 @@ def _steps(B: int, quick: bool) -> int:
     return int(np.clip(budget / B, lo, hi)) // 10 * 10
 
 
+#: Repeats of each forward row (its best is reported): on a shared machine a burst of load has
+#: spoilt all of 3 (7.35 against 5.1 ns at batch 16 384, the same code in the next run).
+FORWARD_REPEATS = 5
+
+
 def forward_table(quick: bool, progress) -> list[dict]:
-    """The default scenario at batch 1…65536 in float32 (1…4096 in float64); on an accelerator
-    float32 goes on to 2^20 (about 1e6) trajectories."""
+    """The default scenario at batch 1…65536 in float32 (1…4096 in float64), each the best of
+    :data:`FORWARD_REPEATS`; on an accelerator float32 goes on to 2^20 (about 1e6) trajectories."""
     f32 = (1, 64, 1024, 4096, 16384, 65536)
     if jax.devices()[0].platform != "cpu":
         f32 += (262144, 1048576)
     rows = []
     for dtype, batches in (("float32", f32), ("float64", (1, 64, 1024, 4096))):
         for B in batches:
-            rows.append(_forward(B, _steps(B, quick), dtype, DEFAULT))
+            rows.append(_forward(B, _steps(B, quick), dtype, DEFAULT, repeats=FORWARD_REPEATS))
             progress(f"forward {dtype} B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
     return rows
 
@@ -546,7 +551,7 @@ def markdown(r: dict) -> str:
         lines.append(f"| {k} | {r[k]:.4g} | {t['target']} | {'yes' if t['met'] else 'no'} |")
     lines += ["", f"Gradient target: `eha tune`'s default mode (`{r['grad_mode']}`) on its default problem (below). "
               f"XLA_FLAGS: `{r.get('xla_flags', '?')}`.", "",
-              "## Forward (10 kHz ZOH, hard friction, sign law, dt = 1e-5 s)", "",
+              f"## Forward (10 kHz ZOH, hard friction, sign law, dt = 1e-5 s; best of {r['forward'][0].get('repeats', 3)})", "",
               "| dtype | batch | steps | ns / traj-step | traj-s / s | XLA memory MiB | compile s | kernels / step "
               "(array reads) |", "|---|---|---|---|---|---|---|---|"]
     for f in r["forward"]:

@@ -67,7 +67,7 @@ def at_least(x, lo):
 
 
 def between(x, lo, hi):
-    """``clip(x, lo, hi)`` as selects (see :func:`at_least`)."""
+    """``clip(x, lo, hi)`` as selects (see :func:`at_least`): the same values, NaN included."""
     return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
 
 

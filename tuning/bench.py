@@ -373,10 +373,11 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
     train = spread(train)
     space = Space(s.space, s.complex_pair, tune_phi=True)
     theta = jnp.asarray(space.theta(eh.paper_placed_gains().replace(phi=s.phi0, branch=s.branch)), jnp.float32)
-    compiled, cfgs, calls = {}, {}, {}
+    compiled, cfgs, objs, calls = {}, {}, {}, {}
     for mode in ("forward", *GRAD_MODES):
         cfgs[mode] = dataclasses.replace(training_config(s), checkpoint=mode == "rev")
-        obj = Objective(space, train, cfgs[mode], s.weights, s.objective, switch="tanh", branch=s.branch, budget=budget)
+        objs[mode] = obj = Objective(space, train, cfgs[mode], s.weights, s.objective, switch="tanh", branch=s.branch,
+                                     budget=budget)
         # the jitted functions eha tune's descent calls, the objective an argument
         lowered = (evaluate.lower(obj, theta, None, train) if mode == "forward"
                    else value_and_grad.lower(obj, theta, None, train, mode))
@@ -395,7 +396,7 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
     # a CEM generation: the whole population in one batch of P·B trajectories (best of 3)
     pop = jnp.asarray(np.asarray(theta) + 0.1 * np.random.default_rng(0).standard_normal((s.population, theta.size)),
                       jnp.float32)
-    obj = Objective(space, train, cfg, s.weights, s.objective, switch="tanh", branch=s.branch, budget=budget)
+    obj = objs["forward"]  # the forward objective above, evaluated at P θ at once
     gen = evaluate.lower(obj, pop, None, train).compile()
     gen_s = _best(lambda: gen(obj, pop, None, train), 3)
     population = {"population": s.population, "trajectories": s.population * B, "run_s": gen_s,

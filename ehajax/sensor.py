@@ -4,6 +4,11 @@ Each controller sample draws fresh Gaussian noise from a counter-based stream: T
 hashes the counters (sample, 0) and (sample, 1) under the scenario's key, so the noise of a
 scenario is a pure function of (key, sample) and does not depend on batch size, chunking or
 device layout.
+
+The hash is written out here (:func:`threefry2x32`, the same words as
+``jax.extend.random.threefry_2x32``, tested bit for bit): jax lowers its own on CPU as a loop
+of 5 iterations (to compile faster), which in the closed loop was a while loop nested in every
+controller period, 16 kernels per iteration, 80 per sample.
 """
 
 from __future__ import annotations
@@ -11,13 +16,34 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.random import threefry_2x32
 
 from ._tree import pytree_dataclass, require
 
-__all__ = ["MeasurementNoise", "N_MEASURED"]
+__all__ = ["MeasurementNoise", "N_MEASURED", "threefry2x32"]
 
 N_MEASURED = 4  # x1 [m], x2 [m/s], x3 [Pa], x4 [m]
+
+#: Threefry-2x32's rotation constants, the two groups of four rounds taken in turn (Salmon et al.,
+#: "Parallel random numbers: as easy as 1, 2, 3", SC 2011, table 4).
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+_PARITY = 0x1BD11BDA  # the key schedule's constant
+
+
+def threefry2x32(k0, k1, x0, x1):
+    """Threefry-2x32, 20 rounds, of the block (x0, x1) under the key (k0, k1): uint32 arrays,
+    broadcast together; returns the two output words.  The same function as
+    ``jax.extend.random.threefry_2x32`` (which takes the blocks as the two halves of one array),
+    unrolled."""
+    u32 = lambda v: jnp.asarray(v, jnp.uint32)
+    k0, k1, x0, x1 = u32(k0), u32(k1), u32(x0), u32(x1)
+    ks = (k0, k1, k0 ^ k1 ^ np.uint32(_PARITY))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = ((x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r))) ^ x0
+        x0, x1 = x0 + ks[(i + 1) % 3], x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x0, x1
 
 
 @pytree_dataclass
@@ -52,9 +78,10 @@ class MeasurementNoise:
         (|z| < 5.4).
         """
         sigma = jnp.asarray(self.sigma)
-        j = jnp.asarray(index, jnp.uint32)
-        zero = jnp.zeros_like(j)
-        # threefry_2x32 pairs word i of the first half with word i of the second: blocks (j, 0), (j, 1)
-        bits = threefry_2x32(jnp.asarray(self.key, jnp.uint32), jnp.stack([j, j, zero, zero + 1]))
+        key = jnp.asarray(self.key, jnp.uint32)
+        # blocks (j, 0) and (j, 1); the words in the order jax.extend.random.threefry_2x32 gives
+        # them for the counts (j, j, 0, 1): both first words, then both second words
+        first, second = threefry2x32(key[..., 0], key[..., 1], jnp.asarray(index, jnp.uint32), jnp.arange(2, dtype=jnp.uint32))
+        bits = jnp.concatenate([first, second], -1)
         u = (bits >> 8).astype(sigma.dtype) * 2.0**-23 - (1 - 2.0**-24)  # exact in float32
         return sigma * (2**0.5 * jax.lax.erf_inv(u))  # a Python float keeps the dtype

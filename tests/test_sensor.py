@@ -62,3 +62,34 @@ def test_noise_is_a_function_of_key_only():
     batch = stack_scenarios([_sc([7, 0], M=100.0), _sc([7, 1]), _sc([7, 2], M=500.0)])
     assert float(simulate_batch(g, batch, CFG).metrics.mse[1]) == alone
     assert float(simulate(g, _sc([7, 2]), CFG).metrics.mse) != alone
+
+
+def test_threefry_is_jax_threefry_bit_for_bit():
+    """The unrolled hash gives the words of ``jax.extend.random.threefry_2x32`` (whose counts are
+    the blocks' first words, then their second words), over random keys and blocks."""
+    from jax.extend.random import threefry_2x32
+
+    from ehajax.sensor import threefry2x32
+
+    rng = np.random.default_rng(0)
+    keys = rng.integers(0, 2**32, (64, 2), dtype=np.uint32)
+    blocks = rng.integers(0, 2**32, (64, 3, 2), dtype=np.uint32)  # 3 blocks per key
+    got = np.asarray(jnp.concatenate(threefry2x32(keys[:, :1], keys[:, 1:], blocks[..., 0], blocks[..., 1]), -1))
+    ref = np.stack([np.asarray(threefry_2x32(jnp.asarray(k), jnp.asarray(np.concatenate([b[:, 0], b[:, 1]]))))
+                    for k, b in zip(keys, blocks)])
+    np.testing.assert_array_equal(got, ref)
+    # the published known-answer vector (Random123's kat_vectors: threefry2x32_20, key and
+    # block all ones)
+    ones = np.uint32(0xFFFFFFFF)
+    np.testing.assert_array_equal(np.asarray(threefry2x32(ones, ones, ones, ones)), [0x1CB996FC, 0xBB002BE7])
+
+
+def test_the_noise_draw_adds_no_loop_to_the_controller_period():
+    """jax's own Threefry lowers on CPU to a while loop of 5 iterations; the closed loop with
+    noise has the same loops as without (the record, period and plant-step loops)."""
+    import re
+
+    def loops(sc):
+        return len(re.findall(r" while\(", simulate.lower(paper_placed_gains(), sc, CFG).compile().as_text()))
+
+    assert loops(_sc([1, 2])) == loops(Scenario(chen0=jnp.array([-3.0, 2.0, 20.0]), plant=PlantParams(M=300.0)))

@@ -24,7 +24,7 @@ __all__ = ["MeasurementNoise", "N_MEASURED", "threefry2x32"]
 N_MEASURED = 4  # x1 [m], x2 [m/s], x3 [Pa], x4 [m]
 
 #: Threefry-2x32's rotation constants, the two groups of four rounds taken in turn (Salmon et al.,
-#: "Parallel random numbers: as easy as 1, 2, 3", SC 2011, table 4).
+#: "Parallel random numbers: as easy as 1, 2, 3", SC 2011; the same as JAX's and Random123's).
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 _PARITY = 0x1BD11BDA  # the key schedule's constant
 
@@ -81,7 +81,8 @@ class MeasurementNoise:
         key = jnp.asarray(self.key, jnp.uint32)
         # blocks (j, 0) and (j, 1); the words in the order jax.extend.random.threefry_2x32 gives
         # them for the counts (j, j, 0, 1): both first words, then both second words
-        first, second = threefry2x32(key[..., 0], key[..., 1], jnp.asarray(index, jnp.uint32), jnp.arange(2, dtype=jnp.uint32))
+        j = jnp.asarray(index, jnp.uint32)
+        first, second = threefry2x32(key[..., 0], key[..., 1], j, jnp.arange(2, dtype=jnp.uint32))
         bits = jnp.concatenate([first, second], -1)
         u = (bits >> 8).astype(sigma.dtype) * 2.0**-23 - (1 - 2.0**-24)  # exact in float32
         return sigma * (2**0.5 * jax.lax.erf_inv(u))  # a Python float keeps the dtype

@@ -7,6 +7,7 @@ never sees the disturbance.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -51,13 +52,36 @@ class Disturbance:
         """The sinusoid's phase 2π·freq·t + phase [rad] at time t [s]."""
         return 2 * jnp.pi * self.freq * t + self.phase
 
+    def sincos(self, t):
+        """(sin, cos) of the sinusoid's phase at time t [s]."""
+        a = self.angle(t)
+        return jnp.sin(a), jnp.cos(a)
+
+    @staticmethod
+    def rotate(sincos, rot):
+        """(sin, cos) of a phase advanced by δ, from the rotation ``rot`` = (cos δ, sin δ) of
+        :meth:`rotation`: sin(θ + δ) = sin θ·cos δ + cos θ·sin δ, cos(θ + δ) = cos θ·cos δ −
+        sin θ·sin δ."""
+        s, c = sincos
+        return s * rot[0] + c * rot[1], c * rot[0] - s * rot[1]
+
+    @staticmethod
+    def renormalize(sincos):
+        """(sin, cos) scaled back to unit length.  A rotation rounded to the dtype is not quite
+        one (in float32 cos δ rounds to 1 for δ below 2.4e-4 rad, a 4 Hz sinusoid at 1e-5 s), so
+        carried ones would drift in amplitude; the phase's rounding still random-walks."""
+        s, c = sincos
+        r = jax.lax.rsqrt(s * s + c * c)
+        return s * r, c * r
+
     def rotation(self, dt):
         """(cos δ, sin δ) of the sinusoid's phase advance δ = 2π·freq·dt over a step dt [s].
 
         On a uniform time grid (sin, cos) of the phase advance by a rotation,
         sin(θ + δ) = sin θ·cos δ + cos θ·sin δ and cos(θ + δ) = cos θ·cos δ − sin θ·sin δ:
-        six products and sums per step instead of a sine (the closed loop re-anchors it with
-        one exact sine and cosine per controller period, so rounding cannot build up).
+        six products and sums per step instead of a sine.  The closed loop carries (sin, cos)
+        from period to period too and re-anchors it with an exact sine and cosine every
+        ``ehajax.loop.ANCHOR_PERIODS`` controller periods, so rounding cannot build up.
         """
         d = 2 * jnp.pi * self.freq * dt
         return jnp.cos(d), jnp.sin(d)

@@ -365,6 +365,26 @@ def _rk4(y, u, sc, mode, dt, t, e_noise, c, tau, sin=None):
     return y, r1
 
 
+#: Controller periods between exact re-anchorings of the disturbance's sinusoid.  In between,
+#: the (sin, cos) rotated through the plant steps is carried on, renormalised once per period.
+#: XLA:CPU evaluates float32 sin and cos one element at a time (6.4 ns each, against 0.24 for
+#: exp): with an exact pair every period the sweep's scenario ran at 7.75-8.31 ns per
+#: trajectory-step, with this at 7.23-8.13 (one process, alternating).  Carried over 100 periods
+#: (1000 steps at 10 kHz) the float32 sinusoid stays within 1.5e-5 of its amplitude over 1 s at
+#: 0.5-40 Hz, where the exact pair per period is within 1.1e-5 (its phase 2π·f·t is itself
+#: rounded to float32): tests/test_disturbance.py.
+ANCHOR_PERIODS = 100
+
+
+def _anchor(disturbance: Disturbance, carried, period, t):
+    """(sin, cos) of the sinusoid at time t [s], the first step's midpoint of controller period
+    ``period``: exact every :data:`ANCHOR_PERIODS` periods, else ``carried`` (the previous
+    period's, rotated through its steps) renormalised.  ``period`` is the same for a whole batch,
+    so ``lax.cond`` runs one branch."""
+    return jax.lax.cond(period % ANCHOR_PERIODS == 0, lambda: disturbance.sincos(t),
+                        lambda: Disturbance.renormalize(carried))
+
+
 def _cast(tree, dtype):
     def cast(a):
         a = jnp.asarray(a)
@@ -496,7 +516,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         y_new, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
                         None if sincos is None else sincos[0])
         if sincos is not None:  # advance the sinusoid's phase by one step: a rotation
-            sincos = (sincos[0] * rot[0] + sincos[1] * rot[1], sincos[1] * rot[0] - sincos[0] * rot[1])
+            sincos = Disturbance.rotate(sincos, rot)
         # The sum is non-finite iff some state is; a NaN fails both bounds too.
         ok = (
             jnp.isfinite(sum(y_new))
@@ -513,7 +533,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         return (y_new, k, e, acc, (u, e_noise, c, sincos)), None
 
     def control_step(carry, _):
-        y, X, ref, k, e, u_prev, queue, acc = carry
+        y, X, ref, k, e, u_prev, queue, acc, sincos = carry
         noise = None if sc.noise is None else sc.noise.sample(k // cfg.control_every)
         u, _, u_over = _controller(y, ref, sc, g, cfg, noise)
         if cfg.delay:  # apply the oldest queued command, queue this one
@@ -522,21 +542,19 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         # u is held over the period, so its sums are taken once per sample, weighted.
         at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
         acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
-        sincos = None
-        if sc.disturbance is not None:  # the sinusoid's phase at the first step's midpoint, exactly
-            theta = sc.disturbance.angle((k.astype(dt.dtype) + 0.5) * dt)
-            sincos = (jnp.sin(theta), jnp.cos(theta))
+        if sincos is not None:  # the sinusoid at the first step's midpoint
+            sincos = _anchor(sc.disturbance, sincos, k // cfg.control_every, (k.astype(dt.dtype) + 0.5) * dt)
         inner = (y, k, e, acc, (u, e_noise, _taylor(ref), sincos))
         if cfg.control_every == 1:
             inner, _ = plant_step(inner, jnp.zeros((), jnp.int32))
         else:
             inner, _ = jax.lax.scan(plant_step, inner, jnp.arange(cfg.control_every), unroll=cfg.unroll)
-        y, k, e, acc, _ = inner
+        y, k, e, acc, (*_, sincos) = inner
         # The reference runs on (it does not depend on the plant) unless the run has diverged.
         X_new = _chen_period(X, sc.chen, h)
         X = tuple(jnp.where(acc.diverged, a, b) for a, b in zip(X, X_new))
         ref = _reference(X, sc)
-        return (y, X, ref, k, e, u, queue, acc), None
+        return (y, X, ref, k, e, u, queue, acc, sincos), None
 
     if cfg.checkpoint:
         control_step = jax.checkpoint(control_step)
@@ -547,8 +565,9 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
 
     ys0 = _unstack(y0)
     carry0 = (ys0[:-3], ys0[-3:], ref0, jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
-              Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL))
-    (*_, acc), rec = jax.lax.scan(record_step, carry0, None, n_rec)
+              Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL),
+              None if sc.disturbance is None else sc.disturbance.sincos(0.5 * dt))
+    (*_, acc, _), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt, sc.plant.Ps)
     traj = None
     if cfg.record_every:

@@ -66,3 +66,36 @@ def test_rotation_advances_the_sinusoid_in_float32():
         want = np.sin(float(th) + i * 2 * np.pi * 40.0 * dt)
         assert abs(float(sn) - want) < 1e-6
     assert np.asarray(d.rotation(dt)) == pytest.approx([np.cos(2 * np.pi * 40 * dt), np.sin(2 * np.pi * 40 * dt)], rel=1e-12)
+
+
+@pytest.mark.parametrize("freq", [0.5, 2.0, 8.0, 40.0])
+def test_the_carried_sinusoid_stays_within_float32_rounding_of_the_exact_one(freq):
+    """The loop's sinusoid in float32 over 1 s at 10 kHz (dt = 1e-5 s): rotated through each
+    period's steps, carried on and renormalised, re-anchored exactly every ANCHOR_PERIODS
+    periods (``ehajax.loop._anchor``, as the loop calls it).  Against the float64 sine at each
+    step's midpoint its error stays within 2.5x (+2e-6 of the amplitude) that of an exact float32
+    pair at every period, the scheme before, whose phase 2π·f·t is itself rounded (1e-6 and
+    4e-7 at 0.5 Hz, 1.5e-5 and 1.1e-5 at 40 Hz here).  Carried without re-anchoring or
+    renormalising, it drifted to 3.1e-5-6.5e-4."""
+    import jax
+
+    from ehajax.loop import ANCHOR_PERIODS, _anchor
+
+    dt, every, n_periods = 1e-5, 10, 10_000
+    d = Disturbance(sine=jnp.float32(1.0), freq=jnp.float32(freq), phase=jnp.float32(0.7))
+    rot = d.rotation(jnp.float32(dt))
+    t = (np.arange(n_periods * every) + 0.5) * dt
+
+    def error(anchor):
+        def period(sc, j):
+            sc = anchor(d, sc, j, ((j * every).astype(jnp.float32) + 0.5) * jnp.float32(dt))
+            return jax.lax.scan(lambda sc, _: (Disturbance.rotate(sc, rot), sc[0]), sc, None, every)
+
+        _, sines = jax.jit(lambda: jax.lax.scan(period, d.sincos(jnp.float32(0.5 * dt)), jnp.arange(n_periods)))()
+        return np.abs(np.asarray(sines, np.float64).ravel() - np.sin(2 * np.pi * freq * t + 0.7)).max()
+
+    assert ANCHOR_PERIODS > 1  # the carried branch runs
+    assert error(_anchor) < 2.5 * error(lambda d, sc, j, t: d.sincos(t)) + 2e-6
+    # renormalising puts a pair back on the unit circle to float32 rounding
+    s, c = Disturbance.renormalize((jnp.float32(0.6 * 1.001), jnp.float32(0.8 * 1.001)))
+    assert abs(float(s) ** 2 + float(c) ** 2 - 1) < 1e-6

@@ -68,7 +68,7 @@ class Disturbance:
     @staticmethod
     def renormalize(sincos):
         """(sin, cos) scaled back to unit length.  A rotation rounded to the dtype is not quite
-        one (in float32 cos δ rounds to 1 for δ below 2.4e-4 rad, a 4 Hz sinusoid at 1e-5 s), so
+        one (in float32 cos δ rounds to 1 for δ below 2.4e-4 rad: below 3.9 Hz at 1e-5 s), so
         carried ones would drift in amplitude; the phase's rounding still random-walks."""
         s, c = sincos
         r = jax.lax.rsqrt(s * s + c * c)

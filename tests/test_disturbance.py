@@ -56,12 +56,12 @@ def test_rotation_advances_the_sinusoid_in_float32():
     d = Disturbance(sine=100.0, freq=40.0, phase=0.7)
     d32 = Disturbance(sine=jnp.float32(100.0), freq=jnp.float32(40.0), phase=jnp.float32(0.7))
     dt = 1e-5
-    c, s = (jnp.float32(v) for v in d32.rotation(jnp.float32(dt)))
+    rot = tuple(jnp.float32(v) for v in d32.rotation(jnp.float32(dt)))
     t0 = 0.123
     th = d32.angle(jnp.float32(t0))
-    sn, cs = jnp.sin(th), jnp.cos(th)
+    sn, cs = d32.sincos(jnp.float32(t0))
     for i in range(1, 11):
-        sn, cs = sn * c + cs * s, cs * c - sn * s
+        sn, cs = Disturbance.rotate((sn, cs), rot)  # the loop's own step
         # from the float32 anchor phase on, the rotation itself adds float32 rounding only
         want = np.sin(float(th) + i * 2 * np.pi * 40.0 * dt)
         assert abs(float(sn) - want) < 1e-6

@@ -44,7 +44,7 @@ class Disturbance:
 
     def force(self, t, M, sin=None):
         """M(t) [N] at time t [s] given the constant part M [N]; ``sin``, if given, is the
-        sinusoid's sin(2π·freq·t + phase) already known (see :meth:`rotation`)."""
+        sinusoid's sin(2π·freq·t + phase) already known (see :meth:`phasor`)."""
         step = jnp.where(t >= self.step_time, self.step, jnp.zeros_like(self.step))
         return M + step + self.sine * (jnp.sin(self.angle(t)) if sin is None else sin)
 
@@ -52,36 +52,33 @@ class Disturbance:
         """The sinusoid's phase 2π·freq·t + phase [rad] at time t [s]."""
         return 2 * jnp.pi * self.freq * t + self.phase
 
-    def sincos(self, t):
-        """(sin, cos) of the sinusoid's phase at time t [s]."""
+    def phasor(self, t):
+        """e^(iθ) = cos θ + i·sin θ of the sinusoid's phase θ at time t [s], complex (complex64
+        for float32 fields); its imaginary part is the sine :meth:`force` takes."""
         a = self.angle(t)
-        return jnp.sin(a), jnp.cos(a)
-
-    @staticmethod
-    def rotate(sincos, rot):
-        """(sin, cos) of a phase advanced by δ, from the rotation ``rot`` = (cos δ, sin δ) of
-        :meth:`rotation`: sin(θ + δ) = sin θ·cos δ + cos θ·sin δ, cos(θ + δ) = cos θ·cos δ −
-        sin θ·sin δ."""
-        s, c = sincos
-        return s * rot[0] + c * rot[1], c * rot[0] - s * rot[1]
-
-    @staticmethod
-    def renormalize(sincos):
-        """(sin, cos) scaled back to unit length.  A rotation rounded to the dtype is not quite
-        one (in float32 cos δ rounds to 1 for δ below 2.4e-4 rad: below 3.9 Hz at 1e-5 s), so
-        carried ones would drift in amplitude; the phase's rounding still random-walks."""
-        s, c = sincos
-        r = jax.lax.rsqrt(s * s + c * c)
-        return s * r, c * r
+        return jax.lax.complex(jnp.cos(a), jnp.sin(a))
 
     def rotation(self, dt):
-        """(cos δ, sin δ) of the sinusoid's phase advance δ = 2π·freq·dt over a step dt [s].
+        """e^(iδ) of the sinusoid's phase advance δ = 2π·freq·dt over a step dt [s], complex.
 
-        On a uniform time grid (sin, cos) of the phase advance by a rotation,
-        sin(θ + δ) = sin θ·cos δ + cos θ·sin δ and cos(θ + δ) = cos θ·cos δ − sin θ·sin δ:
-        six products and sums per step instead of a sine.  The closed loop carries (sin, cos)
-        from period to period too and re-anchors it with an exact sine and cosine every
-        ``ehajax.loop.ANCHOR_PERIODS`` controller periods, so rounding cannot build up.
+        On a uniform time grid the phasor advances by one complex product per step,
+        e^(i(θ + δ)) = e^(iθ)·e^(iδ): six products and sums instead of a sine.  The closed loop
+        carries the phasor from period to period too, renormalised (:meth:`renormalize`), and
+        re-anchors it with an exact sine and cosine every ``ehajax.loop.ANCHOR_PERIODS``
+        controller periods, so rounding cannot build up.  One complex array rather than a
+        (sin, cos) pair: XLA:CPU updates it in place in one kernel, where the pair took two
+        kernels and two copies per plant step (a kernel cannot write two arrays).
         """
         d = 2 * jnp.pi * self.freq * dt
-        return jnp.cos(d), jnp.sin(d)
+        return jax.lax.complex(jnp.cos(d), jnp.sin(d))
+
+    @staticmethod
+    def renormalize(z):
+        """The phasor z scaled back to unit modulus.  A rotation rounded to the dtype is not
+        quite one (in float32 cos δ rounds to 1 for δ below 2.4e-4 rad: below 3.9 Hz at 1e-5 s),
+        so carried ones would drift in amplitude; the phase's rounding still random-walks."""
+        # 1/|z| with XLA's complex abs, not rsqrt(re² + im²): XLA:CPU's rsqrt rounded that
+        # differently in its vectorised loop and in the scalar one over a batch's remainder, so a
+        # trajectory's result depended on its place in the batch (one device against two)
+        r = 1.0 / jnp.abs(z)
+        return jax.lax.complex(jnp.real(z) * r, jnp.imag(z) * r)

@@ -366,7 +366,7 @@ def _rk4(y, u, sc, mode, dt, t, e_noise, c, tau, sin=None):
 
 
 #: Controller periods between exact re-anchorings of the disturbance's sinusoid.  In between,
-#: the (sin, cos) rotated through the plant steps is carried on, renormalised once per period.
+#: its phasor e^(iθ) rotated through the plant steps is carried on, renormalised once per period.
 #: XLA:CPU evaluates float32 sin and cos one element at a time (6.4 ns each, against 0.24 for
 #: exp): with an exact pair every period the sweep's scenario ran at 7.75-8.31 ns per
 #: trajectory-step, with this at 7.23-8.13 (one process, alternating).  Carried over 100 periods
@@ -377,11 +377,11 @@ ANCHOR_PERIODS = 100
 
 
 def _anchor(disturbance: Disturbance, carried, period, t):
-    """(sin, cos) of the sinusoid at time t [s], the first step's midpoint of controller period
-    ``period``: exact every :data:`ANCHOR_PERIODS` periods, else ``carried`` (the previous
+    """The sinusoid's phasor at time t [s], one step before the first step's midpoint of
+    controller period ``period``: exact every :data:`ANCHOR_PERIODS` periods, else ``carried`` (the previous
     period's, rotated through its steps) renormalised.  ``period`` is the same for a whole batch,
     so ``lax.cond`` runs one branch."""
-    return jax.lax.cond(period % ANCHOR_PERIODS == 0, lambda: disturbance.sincos(t),
+    return jax.lax.cond(period % ANCHOR_PERIODS == 0, lambda: disturbance.phasor(t),
                         lambda: Disturbance.renormalize(carried))
 
 
@@ -511,12 +511,14 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
 
     def plant_step(carry, i):
         """RK4 step i of the period: (plant states, z0), step index k, error e [m], metrics, and
-        the disturbance sinusoid's (sin, cos) at this step's midpoint (or None)."""
-        y, k, e, acc, (u, e_noise, c, sincos) = carry  # the last four are held over the period
+        the disturbance sinusoid's phasor at the previous step's midpoint (or None)."""
+        y, k, e, acc, (u, e_noise, c, phasor) = carry  # the last four are held over the period
+        if phasor is not None:
+            # Rotated to this step's midpoint first, so the step reads only the new phasor: read
+            # after the rotation had overwritten it, XLA copied the old one at every step.
+            phasor = phasor * rot
         y_new, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
-                        None if sincos is None else sincos[0])
-        if sincos is not None:  # advance the sinusoid's phase by one step: a rotation
-            sincos = Disturbance.rotate(sincos, rot)
+                        None if phasor is None else jnp.imag(phasor))
         # The sum is non-finite iff some state is; a NaN fails both bounds too.
         ok = (
             jnp.isfinite(sum(y_new))
@@ -530,10 +532,10 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         k = k + 1
         acc = acc.step(k * dt, e, jnp.abs(_load_pressure(y_new)), sc.plant.Ps,
                        cfg.pressure_margin, diverged, y_new[0], y_new[2:4] if n_plant == N_PHYSICAL else None)
-        return (y_new, k, e, acc, (u, e_noise, c, sincos)), None
+        return (y_new, k, e, acc, (u, e_noise, c, phasor)), None
 
     def control_step(carry, _):
-        y, X, ref, k, e, u_prev, queue, acc, sincos = carry
+        y, X, ref, k, e, u_prev, queue, acc, phasor = carry
         noise = None if sc.noise is None else sc.noise.sample(k // cfg.control_every)
         u, _, u_over = _controller(y, ref, sc, g, cfg, noise)
         if cfg.delay:  # apply the oldest queued command, queue this one
@@ -542,19 +544,19 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         # u is held over the period, so its sums are taken once per sample, weighted.
         at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
         acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
-        if sincos is not None:  # the sinusoid at the first step's midpoint
-            sincos = _anchor(sc.disturbance, sincos, k // cfg.control_every, (k.astype(dt.dtype) + 0.5) * dt)
-        inner = (y, k, e, acc, (u, e_noise, _taylor(ref), sincos))
+        if phasor is not None:  # the sinusoid one step before the first step's midpoint
+            phasor = _anchor(sc.disturbance, phasor, k // cfg.control_every, (k.astype(dt.dtype) - 0.5) * dt)
+        inner = (y, k, e, acc, (u, e_noise, _taylor(ref), phasor))
         if cfg.control_every == 1:
             inner, _ = plant_step(inner, jnp.zeros((), jnp.int32))
         else:
             inner, _ = jax.lax.scan(plant_step, inner, jnp.arange(cfg.control_every), unroll=cfg.unroll)
-        y, k, e, acc, (*_, sincos) = inner
+        y, k, e, acc, (*_, phasor) = inner
         # The reference runs on (it does not depend on the plant) unless the run has diverged.
         X_new = _chen_period(X, sc.chen, h)
         X = tuple(jnp.where(acc.diverged, a, b) for a, b in zip(X, X_new))
         ref = _reference(X, sc)
-        return (y, X, ref, k, e, u, queue, acc, sincos), None
+        return (y, X, ref, k, e, u, queue, acc, phasor), None
 
     if cfg.checkpoint:
         control_step = jax.checkpoint(control_step)
@@ -566,7 +568,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     ys0 = _unstack(y0)
     carry0 = (ys0[:-3], ys0[-3:], ref0, jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
               Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL),
-              None if sc.disturbance is None else sc.disturbance.sincos(0.5 * dt))
+              None if sc.disturbance is None else sc.disturbance.phasor(-0.5 * dt))
     (*_, acc, _), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt, sc.plant.Ps)
     traj = None

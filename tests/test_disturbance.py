@@ -51,51 +51,54 @@ def test_integral_action_rejects_a_step_but_not_a_sinusoid():
 
 
 def test_rotation_advances_the_sinusoid_in_float32():
-    """Ten steps of the rotation from its anchor (one controller period of the loop) add only
+    """Ten rotations of the phasor from its anchor (one controller period of the loop) add only
     float32 rounding to the sine of the anchor's phase advanced exactly."""
     d = Disturbance(sine=100.0, freq=40.0, phase=0.7)
     d32 = Disturbance(sine=jnp.float32(100.0), freq=jnp.float32(40.0), phase=jnp.float32(0.7))
     dt = 1e-5
-    rot = tuple(jnp.float32(v) for v in d32.rotation(jnp.float32(dt)))
+    w = d32.rotation(jnp.float32(dt))
+    assert w.dtype == jnp.complex64
     t0 = 0.123
     th = d32.angle(jnp.float32(t0))
-    sn, cs = d32.sincos(jnp.float32(t0))
+    z = d32.phasor(jnp.float32(t0))
     for i in range(1, 11):
-        sn, cs = Disturbance.rotate((sn, cs), rot)  # the loop's own step
+        z = z * w  # the loop's own step
         # from the float32 anchor phase on, the rotation itself adds float32 rounding only
         want = np.sin(float(th) + i * 2 * np.pi * 40.0 * dt)
-        assert abs(float(sn) - want) < 1e-6
-    assert np.asarray(d.rotation(dt)) == pytest.approx([np.cos(2 * np.pi * 40 * dt), np.sin(2 * np.pi * 40 * dt)], rel=1e-12)
+        assert abs(float(jnp.imag(z)) - want) < 1e-6
+    assert complex(d.rotation(dt)) == pytest.approx(np.exp(2j * np.pi * 40 * dt), rel=1e-12)
+    assert complex(d.phasor(0.3)) == pytest.approx(np.exp(1j * (2 * np.pi * 40 * 0.3 + 0.7)), rel=1e-12)
 
 
 @pytest.mark.parametrize("freq", [0.5, 2.0, 8.0, 40.0])
 def test_the_carried_sinusoid_stays_within_float32_rounding_of_the_exact_one(freq):
-    """The loop's sinusoid in float32 over 1 s at 10 kHz (dt = 1e-5 s): rotated through each
-    period's steps, carried on and renormalised, re-anchored exactly every ANCHOR_PERIODS
-    periods (``ehajax.loop._anchor``, as the loop calls it).  Against the float64 sine at each
-    step's midpoint its error stays within 2.5x (+2e-6 of the amplitude) that of an exact float32
-    pair at every period, the scheme before, whose phase 2π·f·t is itself rounded (1e-6 and
-    4e-7 at 0.5 Hz, 1.5e-5 and 1.1e-5 at 40 Hz here).  Carried without re-anchoring or
-    renormalising, it drifted to 3.1e-5-6.5e-4."""
+    """The loop's sinusoid in float32 over 1 s at 10 kHz (dt = 1e-5 s): its phasor rotated
+    through each period's steps, carried on and renormalised, re-anchored exactly every
+    ANCHOR_PERIODS periods (``ehajax.loop._anchor``, as the loop calls it, one step before the
+    period's first midpoint).  Against the float64 sine at each step's midpoint its error stays
+    within 2.5x (+2e-6 of the amplitude) that of an exact float32 phasor at every period, the
+    scheme before, whose phase 2π·f·t is itself rounded (1e-6 and 4e-7 at 0.5 Hz, 1.5e-5 and
+    1.1e-5 at 40 Hz here).  Carried without re-anchoring or renormalising, it drifted to
+    3.1e-5-6.5e-4."""
     import jax
 
     from ehajax.loop import ANCHOR_PERIODS, _anchor
 
     dt, every, n_periods = 1e-5, 10, 10_000
     d = Disturbance(sine=jnp.float32(1.0), freq=jnp.float32(freq), phase=jnp.float32(0.7))
-    rot = d.rotation(jnp.float32(dt))
+    w = d.rotation(jnp.float32(dt))
     t = (np.arange(n_periods * every) + 0.5) * dt
 
     def error(anchor):
-        def period(sc, j):
-            sc = anchor(d, sc, j, ((j * every).astype(jnp.float32) + 0.5) * jnp.float32(dt))
-            return jax.lax.scan(lambda sc, _: (Disturbance.rotate(sc, rot), sc[0]), sc, None, every)
+        def period(z, j):
+            z = anchor(d, z, j, ((j * every).astype(jnp.float32) - 0.5) * jnp.float32(dt))
+            return jax.lax.scan(lambda z, _: (z * w, jnp.imag(z * w)), z, None, every)
 
-        _, sines = jax.jit(lambda: jax.lax.scan(period, d.sincos(jnp.float32(0.5 * dt)), jnp.arange(n_periods)))()
+        _, sines = jax.jit(lambda: jax.lax.scan(period, d.phasor(jnp.float32(-0.5 * dt)), jnp.arange(n_periods)))()
         return np.abs(np.asarray(sines, np.float64).ravel() - np.sin(2 * np.pi * freq * t + 0.7)).max()
 
     assert ANCHOR_PERIODS > 1  # the carried branch runs
-    assert error(_anchor) < 2.5 * error(lambda d, sc, j, t: d.sincos(t)) + 2e-6
-    # renormalising puts a pair back on the unit circle to float32 rounding
-    s, c = Disturbance.renormalize((jnp.float32(0.6 * 1.001), jnp.float32(0.8 * 1.001)))
-    assert abs(float(s) ** 2 + float(c) ** 2 - 1) < 1e-6
+    assert error(_anchor) < 2.5 * error(lambda d, z, j, t: d.phasor(t)) + 2e-6
+    # renormalising puts a phasor back on the unit circle to float32 rounding, its phase kept
+    z = Disturbance.renormalize(jnp.complex64(complex(0.6, 0.8) * 1.001))
+    assert abs(abs(complex(z)) - 1) < 1e-6 and np.angle(complex(z)) == pytest.approx(np.angle(0.6 + 0.8j), abs=1e-7)

@@ -32,8 +32,8 @@ What bounds the pressures (not a clip on the state):
   emptying chamber approaches 0 Pa and does not cross it; floored at ``cav_floor``·βe so that
   a cavitated chamber refills when flow returns (in float32 P would otherwise underflow to 0,
   where β = 0 holds it).  At the centre β is 0.47 % below βe.  (1 − exp(−P/p_cav)) has the
-  same two ends; the rational form costs one rsqrt instead of an expm1, measured 10-20 % of the
-  plant's step on the CPU;
+  same two ends; the rational form costs a root and a divide instead of an expm1 (measured 10-20 % of the
+  plant's step on the CPU against XLA's rsqrt, which :func:`_inv_sqrt` replaced);
 * above, a relief valve from each chamber to tank, Qr = K_r·max(P − Ps, 0): a sealed chamber
   squeezed by the load (valve closed) cannot climb far above supply.  A connected chamber above
   supply already flows back through the valve.  K_r is large (an ideal relief valve: 5.6 kPa of
@@ -130,9 +130,21 @@ def centre_state(p: PlantParams, h: HydraulicParams, x1=0.0, x2=0.0):
     return (x1, x2, pm + 0.0 * x1, pm + 0.0 * x1, 0.0 * x1, 0.0 * x1)
 
 
+def _inv_sqrt(y):
+    """1/√y for y > 0, the root and the quotient each rounded once.
+
+    Not ``lax.rsqrt`` (nor a/√b, which XLA rewrites into a·rsqrt(b)): XLA:CPU computes rsqrt by
+    an approximation refined by a Newton step, whose last bit depended on the vector width LLVM
+    chose for the loop, hence on the batch size: a trajectory's result changed with how many
+    shared its device (one device against two).  The select hides the root from that rewrite.
+    """
+    s = jnp.sqrt(y)
+    return 1.0 / jnp.where(s > 0, s, 1.0)
+
+
 def _sroot(dp, dp_lam):
     """sgn(Δp)·√|Δp| [√Pa], turning into Δp/√dp_lam below |Δp| ≈ dp_lam (finite slope at 0)."""
-    return dp * jax.lax.rsqrt(jnp.abs(dp) + dp_lam)
+    return dp * _inv_sqrt(jnp.abs(dp) + dp_lam)
 
 
 def _pos_part(x, w, smooth: bool):
@@ -155,7 +167,7 @@ def _contact(x, v, limit, k, c, w, smooth: bool):
 
 def _bulk(P, beta_e, h: HydraulicParams):
     """β(P) [Pa]: βe·P/√(P² + p_cav²), at least cav_floor·βe."""
-    return beta_e * jnp.maximum(P * jax.lax.rsqrt(P * P + h.p_cav * h.p_cav), h.cav_floor)
+    return beta_e * jnp.maximum(P * _inv_sqrt(P * P + h.p_cav * h.p_cav), h.cav_floor)
 
 
 def physical_rates(x1, x2, P1, P2, x4, x5, u, p: PlantParams, h: HydraulicParams, fr: FrictionParams,

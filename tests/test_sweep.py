@@ -109,6 +109,10 @@ def test_sweep_writes_summary_csv_figures_and_throughput(reference_run):
 
 def test_physical_plant_sweep_reports_chambers_and_travel(spec, reference_run, tmp_path):
     _eha(_args(spec, tmp_path, "--plant", "physical", "--sensitivity-samples", "0", samples=4))
+    # the same bytes on two devices: XLA:CPU's approximate rsqrt, which the physical plant used,
+    # had rounded with the batch size per device (ehajax.physical._inv_sqrt)
+    _eha(_args(spec, tmp_path / "two", "--plant", "physical", "--sensitivity-samples", "0", samples=4), devices=2)
+    _same(tmp_path, tmp_path / "two")
     s = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in summary"))
     assert s["digital"]["plant"] == "physical"
     for t in s["tables"].values():

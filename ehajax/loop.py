@@ -370,7 +370,7 @@ def _rk4(y, u, sc, mode, dt, t, e_noise, c, tau, sin=None):
 #: XLA:CPU evaluates float32 sin and cos one element at a time (6.4 ns each, against 0.24 for
 #: exp): with an exact pair every period the sweep's scenario ran at 7.75-8.31 ns per
 #: trajectory-step, with this at 7.23-8.13 (one process, alternating).  Carried over 100 periods
-#: (1000 steps at 10 kHz) the float32 sinusoid stays within 1.5e-5 of its amplitude over 1 s at
+#: (1000 steps at 10 kHz) the float32 sinusoid stays within 1.6e-5 of its amplitude over 1 s at
 #: 0.5-40 Hz, where the exact pair per period is within 1.1e-5 (its phase 2π·f·t is itself
 #: rounded to float32): tests/test_disturbance.py.
 ANCHOR_PERIODS = 100

@@ -77,8 +77,8 @@ def test_the_carried_sinusoid_stays_within_float32_rounding_of_the_exact_one(fre
     ANCHOR_PERIODS periods (``ehajax.loop._anchor``, as the loop calls it, one step before the
     period's first midpoint).  Against the float64 sine at each step's midpoint its error stays
     within 2.5x (+2e-6 of the amplitude) that of an exact float32 phasor at every period, the
-    scheme before, whose phase 2π·f·t is itself rounded (1e-6 and 4e-7 at 0.5 Hz, 1.5e-5 and
-    1.1e-5 at 40 Hz here).  Carried without re-anchoring or renormalising, it drifted to
+    scheme before, whose phase 2π·f·t is itself rounded (8.8e-7 and 4.2e-7 at 0.5 Hz, 1.6e-5
+    and 1.1e-5 at 40 Hz here).  Carried without re-anchoring or renormalising, it drifted to
     3.1e-5-6.5e-4."""
     import jax
 

@@ -378,9 +378,9 @@ ANCHOR_PERIODS = 100
 
 def _anchor(disturbance: Disturbance, carried, period, t):
     """The sinusoid's phasor at time t [s], one step before the first step's midpoint of
-    controller period ``period``: exact every :data:`ANCHOR_PERIODS` periods, else ``carried`` (the previous
-    period's, rotated through its steps) renormalised.  ``period`` is the same for a whole batch,
-    so ``lax.cond`` runs one branch."""
+    controller period ``period``: exact every :data:`ANCHOR_PERIODS` periods, else ``carried``
+    (the previous period's, rotated through its steps) renormalised.  ``period`` is the same
+    for a whole batch, so ``lax.cond`` runs one branch."""
     return jax.lax.cond(period % ANCHOR_PERIODS == 0, lambda: disturbance.phasor(t),
                         lambda: Disturbance.renormalize(carried))
 

@@ -77,8 +77,8 @@ class Disturbance:
         """The phasor z scaled back to unit modulus.  A rotation rounded to the dtype is not
         quite one (in float32 cos δ rounds to 1 for δ below 2.4e-4 rad: below 3.9 Hz at 1e-5 s),
         so carried ones would drift in amplitude; the phase's rounding still random-walks."""
-        # 1/|z| with XLA's complex abs, not rsqrt(re² + im²): XLA:CPU's rsqrt rounded that
-        # differently in its vectorised loop and in the scalar one over a batch's remainder, so a
-        # trajectory's result depended on its place in the batch (one device against two)
+        # 1/|z| with XLA's complex abs, not rsqrt(re² + im²): XLA:CPU's rsqrt is not correctly
+        # rounded, and which values it rounded off changed with the batch size of the call, so a
+        # trajectory's result depended on how many shared its device (one device against two)
         r = 1.0 / jnp.abs(z)
         return jax.lax.complex(jnp.real(z) * r, jnp.imag(z) * r)

@@ -133,10 +133,11 @@ def centre_state(p: PlantParams, h: HydraulicParams, x1=0.0, x2=0.0):
 def _inv_sqrt(y):
     """1/√y for y > 0, the root and the quotient each rounded once.
 
-    Not ``lax.rsqrt`` (nor a/√b, which XLA rewrites into a·rsqrt(b)): XLA:CPU computes rsqrt by
-    an approximation refined by a Newton step, whose last bit depended on the vector width LLVM
-    chose for the loop, hence on the batch size: a trajectory's result changed with how many
-    shared its device (one device against two).  The select hides the root from that rewrite.
+    Not ``lax.rsqrt`` (nor a/√b, which XLA rewrites into a·rsqrt(b)): XLA:CPU's rsqrt is not
+    correctly rounded (one ulp off on 19 of 176 valve roots in one call), and which values it
+    rounded off changed with the batch size of the call (17 others in two calls of 88), so a
+    trajectory's result changed with how many shared its device (one device against two).
+    The select hides the root from that rewrite.
     """
     s = jnp.sqrt(y)
     return 1.0 / jnp.where(s > 0, s, 1.0)

@@ -264,7 +264,8 @@ def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
     `make run` differed by 5e-7 relative in RMS, the sign rows not at all).  The elasticities
     match those of separate ±5 % runs."""
     import ehajax as eh
-    from tuning.sweep import SENS_GAINS, SweepSettings, _Runner, _scaled, per_sample
+    from tuning.sweep import SweepSettings, _Runner, _scaled, per_sample
+    from tuning.sweep_summary import SENS_GAINS
     from tuning.uncertainty import load_spec
 
     sp = load_spec(spec)

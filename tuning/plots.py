@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .io import atomic_savefig  # noqa: E402
+from .sweep_summary import SENS_GAINS, failed, rank_correlation  # noqa: E402
 
 __all__ = ["tracking_figure", "sweep_figures"]
 
@@ -66,8 +67,6 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
     """Figures of a sweep (``tuning.sweep``): ECDF, error against each uncertain value, failure
     map, paired comparison, sensitivities.  Diverged samples are drawn apart, never as numbers."""
     from pathlib import Path
-
-    from .sweep import SENS_GAINS, failed
 
     out = Path(out)
     names = spec.uncertain
@@ -214,8 +213,6 @@ def sweep_figures(out, spec, sources, draws, results, n) -> None:
 
 
 def _rank(x, y) -> float:
-    from .sweep import rank_correlation
-
     r = rank_correlation(x, y)
     return 0.0 if r is None else r
 

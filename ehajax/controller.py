@@ -119,6 +119,11 @@ def control(x, z0, ref, p: PlantParams, g: Gains):
 
     Uses only x1..x4 (the design model's states), as the paper's controller does.
     """
+    q, w, s = control_factors(x, z0, ref, p, g)
+    return q * w, s
+
+
+def control_factors(x, z0, ref, p: PlantParams, g: Gains):
+    """(−k4/b̄4, switch(s), s): the factors of eq (24), u = (−k4/b̄4)·switch(s)."""
     s = block_states(x, z0, ref, p, g)[..., 4]
-    u = -g.k4 / b4_bar(x, p, g.branch) * switch(s, g)
-    return u, s
+    return -g.k4 / b4_bar(x, p, g.branch), switch(s, g), s

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._tree import pytree_dataclass, require
-from .controller import control
+from .controller import control_factors
 from .disturbance import Disturbance
 from .gains import Gains
 from .metrics import Accumulator, Metrics
@@ -397,15 +397,26 @@ def _controller(y, ref, sc: Scenario, g: Gains, cfg: SimConfig, noise=None):
     """(u, s, u_over) at the tuple state ``y`` (plant states and z0 first) and reference ``ref``
     = (r, ṙ, r̈, r⃛): the sampled law (24) on the measured x1..x4 (plus ``noise``, shape (4,))
     with the controller's model, clipped to u_max, and how far the command exceeded the limit [A]."""
+    q, w, s = _law(y, ref, sc, g, noise)
+    u, u_over = _limit(q * w, cfg)
+    return u, s, u_over
+
+
+def _law(y, ref, sc: Scenario, g: Gains, noise=None):
+    """The factors (−k4/b̄4, switch(s)) of the law (24) and s (:func:`control_factors`)."""
     # the noise is added per state before stacking: XLA then reads each measured state as one
     # contiguous (B,) vector (a stacked (B, 4) sum was strided; one A/B run: 14.7 -> 13.2 ns in a sweep)
     x = _measured(y) if noise is None else tuple(m + noise[i] for i, m in enumerate(_measured(y)))
     x = jnp.stack(x)
-    u, s = control(x, y[PLANTS["physical" if _is_physical(y) else "paper"]], ref,
-                   sc.plant if sc.model is None else sc.model, g)
+    return control_factors(x, y[PLANTS["physical" if _is_physical(y) else "paper"]], ref,
+                           sc.plant if sc.model is None else sc.model, g)
+
+
+def _limit(u, cfg: SimConfig):
+    """(u clipped to ``cfg.u_max``, how far u exceeds it [A])."""
     if cfg.u_max is None:
-        return u, s, jnp.zeros_like(u)
-    return between(u, -cfg.u_max, cfg.u_max), s, at_least(jnp.abs(u) - cfg.u_max, 0.0)
+        return u, jnp.zeros_like(u)
+    return between(u, -cfg.u_max, cfg.u_max), at_least(jnp.abs(u) - cfg.u_max, 0.0)
 
 
 def _reference(X, sc: Scenario):
@@ -534,19 +545,23 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
                        cfg.pressure_margin, diverged, y_new[0], y_new[2:4] if n_plant == N_PHYSICAL else None)
         return (y_new, k, e, acc, (u, e_noise, c, phasor)), None
 
-    def control_step(carry, _):
-        y, X, ref, k, e, u_prev, queue, acc, phasor = carry
+    def command(y, ref, k):
+        """The law's two factors (:func:`_law`) from the measurement at plant step k, a controller
+        sample, and that sample's noise on x1 (or None)."""
         noise = None if sc.noise is None else sc.noise.sample(k // cfg.control_every)
-        u, _, u_over = _controller(y, ref, sc, g, cfg, noise)
+        return _law(y, ref, sc, g, noise)[:2], None if noise is None else noise[0]
+
+    def control_step(carry, _):
+        y, X, c, k, e, u_prev, queue, acc, phasor, ((q, w), e_noise) = carry
+        u, u_over = _limit(q * w, cfg)
         if cfg.delay:  # apply the oldest queued command, queue this one
             u, queue = queue[0], queue[1:] + (u,)
-        e_noise = None if noise is None else noise[0]
         # u is held over the period, so its sums are taken once per sample, weighted.
         at_limit = jnp.zeros((), bool) if limit is None else jnp.abs(u) >= limit
         acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
         if phasor is not None:  # the sinusoid one step before the first step's midpoint
             phasor = _anchor(sc.disturbance, phasor, k // cfg.control_every, (k.astype(dt.dtype) - 0.5) * dt)
-        inner = (y, k, e, acc, (u, e_noise, _taylor(ref), phasor))
+        inner = (y, k, e, acc, (u, e_noise, c, phasor))
         if cfg.control_every == 1:
             inner, _ = plant_step(inner, jnp.zeros((), jnp.int32))
         else:
@@ -556,7 +571,14 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         X_new = _chen_period(X, sc.chen, h)
         X = tuple(jnp.where(acc.diverged, a, b) for a, b in zip(X, X_new))
         ref = _reference(X, sc)
-        return (y, X, ref, k, e, u, queue, acc, phasor), None
+        # The next sample's law is evaluated here, at the end of this period, rather than at the
+        # start of the next: the period's plant steps then take over the carried state in place,
+        # where a controller reading it first made XLA copy it.  It is carried as its two factors,
+        # before their product and the limit: so the law's derivative has one reader (the product
+        # had two, the limit and its excess, and XLA recomputed the law in each), and the factors
+        # give the same bits at any batch size (the product fused with the law did not, in a tanh
+        # row of the sweep; tests/test_sweep.py).
+        return (y, X, _taylor(ref), k, e, u, queue, acc, phasor, command(y, ref, k)), None
 
     if cfg.checkpoint:
         control_step = jax.checkpoint(control_step)
@@ -566,10 +588,11 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         return carry, (jnp.stack((*carry[0], *carry[1])), carry[3])
 
     ys0 = _unstack(y0)
-    carry0 = (ys0[:-3], ys0[-3:], ref0, jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
+    carry0 = (ys0[:-3], ys0[-3:], _taylor(ref0), jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
               Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL),
-              None if sc.disturbance is None else sc.disturbance.phasor(-0.5 * dt))
-    (*_, acc, _), rec = jax.lax.scan(record_step, carry0, None, n_rec)
+              None if sc.disturbance is None else sc.disturbance.phasor(-0.5 * dt),
+              command(ys0[:-3], ref0, jnp.zeros((), jnp.int32)))
+    (*_, acc, _, _), rec = jax.lax.scan(record_step, carry0, None, n_rec)
     metrics = acc.finish(cfg.n_steps, cfg.dt, sc.plant.Ps)
     traj = None
     if cfg.record_every:

@@ -430,6 +430,19 @@ def test_no_step_is_taken_from_a_minimum():
         assert all(h["trial_objective"] > 0 for h in hist if not h["accepted"])
 
 
+def test_auto_estimator_alternates_while_steps_are_rejected():
+    """Under ``auto`` a rejected pathwise step is followed by a smoothed one and a rejected
+    smoothed step by a pathwise one, until ``max_rejections`` in a row stop the descent.  (It
+    stayed on smoothing after the first rejection: at a kink of the sampled loop's cost, where
+    the smoothed steps were rejected too, a make-run row stopped at 0.23 A/s of its 0.5 A/s.)"""
+    th0 = np.asarray(_Bowl.centre, np.float32)  # the minimum: every trial is worse
+    th, hist = descend(_Bowl(), th0, 20, lr=0.5, estimator="auto", smoothing=Smoothing(pairs=4), progress=False)
+    steps = [h for h in hist if "estimator" in h]
+    assert [h["estimator"] for h in steps] == ["pathwise", "smoothing"] * 3
+    assert not any(h["accepted"] for h in steps) and hist[-1]["stopped"] == "6 steps in a row rejected"
+    assert np.array_equal(np.asarray(th), th0)
+
+
 def test_compiling_counts_xla_compile_seconds_inside_its_block():
     from tuning.compare import compiling
 

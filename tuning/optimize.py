@@ -153,8 +153,8 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
 
     ``estimator`` (adam): ``pathwise`` (``grad_fn``), ``smoothing`` (:class:`Smoothing`) or
     ``auto``: pathwise where ``growth(θ)`` (the tangent-growth rate, 1/s) is below
-    :data:`ehajax.SMOOTH_GROWTH`, the pathwise gradient is finite and the last step was
-    accepted, else smoothing.  With pathwise gradients and ``growth`` given, a trial point whose
+    :data:`ehajax.SMOOTH_GROWTH`, the pathwise gradient is finite and the last step was not a
+    rejected pathwise one, else smoothing (so while steps are rejected the two alternate).  With pathwise gradients and ``growth`` given, a trial point whose
     growth rate is above :data:`ehajax.SMOOTH_GROWTH` is rejected too: the descent does not walk
     into the relay regime, where its next gradient would be noise.  Two cases always use smoothing
     under ``auto``: the sign law (``objective.switch == "sign"``: no useful pathwise gradient) and
@@ -202,7 +202,7 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     theta, state = eh.replicated_like((theta, state), sc)  # placed as the step returns them
     history = []
     best_theta, best_val, bad = theta, np.inf, 0
-    rejected_last, n_rejected = False, 0
+    rejected_last, n_rejected = None, 0  # the estimator of the last step, if it was rejected
     rate = None  # tangent growth at θ, when known
     traj_s = 0.0  # primal trajectory-seconds simulated (a jacfwd pass counts once; its tangents cost more)
     batch_s = objective.n * objective.config.T
@@ -218,7 +218,10 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
             if rate is None:  # else: the accepted trial's rate, measured last step
                 rate = float(np.max(np.asarray(growth(theta)))) if growth is not None else -np.inf
             row["growth"] = rate
-            use = "smoothing" if rate > eh.SMOOTH_GROWTH or rejected_last else "pathwise"
+            # after a rejected pathwise step, a smoothed one; after a rejected smoothed step, the
+            # pathwise one again (from the optimiser's updated state): at a kink of the sampled
+            # loop's cost a run of smoothed steps was rejected until the descent stopped
+            use = "smoothing" if rate > eh.SMOOTH_GROWTH or rejected_last == "pathwise" else "pathwise"
         if use == "pathwise":
             traj_s += batch_s
             val, g = vg(theta, sc)
@@ -260,7 +263,7 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
         if accepted and use == "pathwise" and growth is not None:
             row["trial_growth"] = float(np.max(np.asarray(growth(trial))))
             accepted = row["trial_growth"] <= eh.SMOOTH_GROWTH
-        rejected_last = not accepted
+        rejected_last = None if accepted else use
         row.update(accepted=accepted, trial_objective=v_trial, s=time.perf_counter() - t0, traj_s=traj_s)
         _record(history, log, row)
         bar.update(1)

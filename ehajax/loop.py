@@ -21,6 +21,7 @@ import dataclasses
 from typing import Any
 
 import jax
+from jax.ad_checkpoint import checkpoint_name
 import jax.numpy as jnp
 import numpy as np
 
@@ -570,7 +571,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         # The reference runs on (it does not depend on the plant) unless the run has diverged.
         X_new = _chen_period(X, sc.chen, h)
         X = tuple(jnp.where(acc.diverged, a, b) for a, b in zip(X, X_new))
-        ref = _reference(X, sc)
+        ref = checkpoint_name(_reference(X, sc), "reference")
         # The next sample's law is evaluated here, at the end of this period, rather than at the
         # start of the next: the period's plant steps then take over the carried state in place,
         # where a controller reading it first made XLA copy it.  It is carried as its two factors,
@@ -581,7 +582,11 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         return (y, X, _taylor(ref), k, e, u, queue, acc, phasor, command(y, ref, k)), None
 
     if cfg.checkpoint:
-        control_step = jax.checkpoint(control_step)
+        # The reference at the period's end (its Chen step and Lie derivatives, which do not
+        # depend on the gains) is saved rather than recomputed in the backward pass, where the
+        # next sample's law needs it: recomputed, it cost a quarter of a reverse-mode gradient.
+        control_step = jax.checkpoint(control_step,
+                                      policy=jax.checkpoint_policies.save_only_these_names("reference"))
 
     def record_step(carry, _):
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)

@@ -41,7 +41,7 @@ from .gains import Gains
 from .params import PlantParams
 from .plant import RADICAND_FLOOR, at_least, flow_root
 
-__all__ = ["block_states", "f3_bar", "d3_bar", "b4_bar", "switch", "control"]
+__all__ = ["block_states", "f3_bar", "d3_bar", "b4_bar", "switch", "control", "control_factors"]
 
 
 def f3_bar(z0, z1, z2, z3, p: PlantParams, g: Gains):

@@ -584,7 +584,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     if cfg.checkpoint:
         # The reference at the period's end (its Chen step and Lie derivatives, which do not
         # depend on the gains) is saved rather than recomputed in the backward pass, where the
-        # next sample's law needs it: recomputed, it cost a quarter of a reverse-mode gradient.
+        # next sample's law needs it: recomputed, it made a reverse-mode gradient a quarter slower.
         control_step = jax.checkpoint(control_step,
                                       policy=jax.checkpoint_policies.save_only_these_names("reference"))
 

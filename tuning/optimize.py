@@ -154,9 +154,10 @@ def descend(objective, theta0, iters: int, method: str = "adam", lr: float = 0.0
     ``estimator`` (adam): ``pathwise`` (``grad_fn``), ``smoothing`` (:class:`Smoothing`) or
     ``auto``: pathwise where ``growth(θ)`` (the tangent-growth rate, 1/s) is below
     :data:`ehajax.SMOOTH_GROWTH`, the pathwise gradient is finite and the last step was not a
-    rejected pathwise one, else smoothing (so while steps are rejected the two alternate).  With pathwise gradients and ``growth`` given, a trial point whose
-    growth rate is above :data:`ehajax.SMOOTH_GROWTH` is rejected too: the descent does not walk
-    into the relay regime, where its next gradient would be noise.  Two cases always use smoothing
+    rejected pathwise one, else smoothing (so while steps are rejected the two alternate).
+    With pathwise gradients and ``growth`` given, a trial point whose growth rate is above
+    :data:`ehajax.SMOOTH_GROWTH` is rejected too: the descent does not walk into the relay
+    regime, where its next gradient would be noise.  Two cases always use smoothing
     under ``auto``: the sign law (``objective.switch == "sign"``: no useful pathwise gradient) and
     a finite chattering budget with the paper's hard ± branch (``objective.branch == 0``): that
     law is discontinuous where the spool crosses zero, which makes Σ|Δu| rough in θ; at a budgeted

@@ -513,8 +513,9 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
 
     n_plant = PLANTS[cfg.plant]
     y0 = _initial(sc, cfg, dtype)
-    ref0 = _reference(_unstack(y0)[-3:], sc)
-    u0, s0, _ = _controller(_unstack(y0), ref0, sc, g, cfg)
+    ys0 = _unstack(y0)
+    ref0 = _reference(ys0[-3:], sc)
+    u0 = _controller(ys0, ref0, sc, g, cfg)[0]  # the command before the first sample (u_prev, the delay queue)
     limit = None if cfg.u_max is None else cfg.u_max * (1 - 1e-6)
     ps_bound = cfg.max_pressure_ratio
     h = cfg.control_every * cfg.dt  # the controller period [s]
@@ -592,7 +593,6 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
         return carry, (jnp.stack((*carry[0], *carry[1])), carry[3])
 
-    ys0 = _unstack(y0)
     carry0 = (ys0[:-3], ys0[-3:], _taylor(ref0), jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
               Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL),
               None if sc.disturbance is None else sc.disturbance.phasor(-0.5 * dt),

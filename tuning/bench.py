@@ -181,7 +181,8 @@ FORWARD_REPEATS = 5
 def forward_table(quick: bool, progress) -> list[dict]:
     """The default scenario at batch 1…65536 in float32 (1…4096 in float64), each the best of
     :data:`FORWARD_REPEATS`; on an accelerator float32 goes on to 2^20 (about 1e6) trajectories."""
-    f32 = (1, 64, 1024, 4096, 16384, 65536)
+    # 8192 and 32768 too: a finer scan around the best batch (16 384 on the Xeon of the passes before)
+    f32 = (1, 64, 1024, 4096, 8192, 16384, 32768, 65536)
     if jax.devices()[0].platform != "cpu":
         f32 += (262144, 1048576)
     rows = []

@@ -18,7 +18,6 @@ only.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any
 
 import jax
@@ -78,9 +77,8 @@ class SimConfig:
         dtype: ``"float32"`` or ``"float64"`` (float64 needs ``jax_enable_x64``).
         record_every: plant steps between recorded trajectory samples (a multiple of
             ``control_every``), or 0 to record nothing.
-        max_position: |x1| above this [m] at any plant step marks a scenario diverged (its
-            state frozen from the start of that controller period: ``Metrics.diverged``).
-        max_pressure_ratio: |x3|/Ps above this at any plant step marks a scenario diverged.
+        max_position: |x1| above this [m] marks a scenario diverged.
+        max_pressure_ratio: |x3|/Ps above this marks a scenario diverged.
         pressure_margin: |x3|/Ps above this counts in ``Metrics.x3_over_ms`` (a penalty).
         checkpoint: rematerialise each controller period in reverse mode (``jax.checkpoint``):
             ``grad`` then stores one carry per controller sample instead of every RK4
@@ -550,42 +548,29 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
     valve = None if n_plant == N_PHYSICAL else servovalve_rk4(sc.plant, dt)
 
     def plant_step(carry, i):
-        """RK4 step i of the period: (plant states, z0), step index k, metrics, and the
-        disturbance sinusoid's phasor at the previous step's midpoint (or None)."""
-        y, k, acc, (u, e_noise, c, phasor) = carry  # the last four are held over the period
+        """RK4 step i of the period: (plant states, z0), step index k, error e [m], metrics, and
+        the disturbance sinusoid's phasor at the previous step's midpoint (or None)."""
+        y, k, e, acc, (u, e_noise, c, phasor) = carry  # the last four are held over the period
         if phasor is not None:
             # Rotated to this step's midpoint first, so the step reads only the new phasor: read
             # after the rotation had overwritten it, XLA copied the old one at every step.
             phasor = phasor * rot
-        y, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
-                    None if phasor is None else jnp.imag(phasor), valve)
-        k = k + 1
-        acc = acc.step(k * dt, y[0] - r, jnp.abs(_load_pressure(y)), sc.plant.Ps,
-                       cfg.pressure_margin, y[0], y[2:4] if n_plant == N_PHYSICAL else None)
-        return (y, k, acc, (u, e_noise, c, phasor)), None
-
-    def settle(y, y_end, c, k, acc, run):
-        """The period's end: the settled state and metrics.  ``y`` and ``acc`` are those at the
-        period's start, ``y_end`` and ``run`` (its per-step sums) those after its steps; if the
-        run has diverged (now or before), the state at the start is kept (frozen) and the
-        metrics are those at the start plus the period's steps at the frozen state.
-
-        Divergence is checked once per period, not at every step: the per-step check and the
-        freeze of every state (7 selects on the 6 states and the error) were 8 of the 28
-        kernels per plant step of `eha bench`'s default scenario.  It misses nothing a per-step
-        check sees: |x1| and |x3| are already kept as running maxima at every step (a NaN
-        stays NaN through them), a non-finite x2 or spool state reaches x1 or x3 at the next
-        step, and the end state is checked whole.  What moves is the freeze, to the period's
-        start.  A run that never diverges gets the same values (the same bits in the bench's
-        and the sweep's forward runs; a gradient, fused differently, moved at float32 rounding).
-        `eha bench`'s default forward, one process, alternating: 3-5 % faster."""
-        ok = (jnp.isfinite(sum(y_end)) & (run.max_x1 <= cfg.max_position)
-              & (run.max_x3 <= ps_bound * sc.plant.Ps))
+        y_new, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
+                        None if phasor is None else jnp.imag(phasor), valve)
+        # The sum is non-finite iff some state is; a NaN fails both bounds too.
+        ok = (
+            jnp.isfinite(sum(y_new))
+            & (jnp.abs(y_new[0]) <= cfg.max_position)
+            & (jnp.abs(_load_pressure(y_new)) <= ps_bound * sc.plant.Ps)
+        )
         diverged = acc.diverged | ~ok
-        frozen = acc.frozen(cfg.control_every, k, dt, y[0] - c[0], jnp.abs(_load_pressure(y)), sc.plant.Ps,
-                            cfg.pressure_margin)
-        pick = functools.partial(jnp.where, diverged)
-        return tuple(map(pick, y, y_end)), jax.tree_util.tree_map(pick, frozen, acc.with_steps(run))
+        # Freeze the state, and the error the metrics add up, from the first step that fails.
+        y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))
+        e = jnp.where(diverged, e, y_new[0] - r)
+        k = k + 1
+        acc = acc.step(k * dt, e, jnp.abs(_load_pressure(y_new)), sc.plant.Ps,
+                       cfg.pressure_margin, diverged, y_new[0], y_new[2:4] if n_plant == N_PHYSICAL else None)
+        return (y_new, k, e, acc, (u, e_noise, c, phasor)), None
 
     def command(y, ref, k):
         """The law's two factors (:func:`_law`) from the measurement at plant step k, a controller
@@ -594,11 +579,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         return _law(y, ref, sc, g, noise)[:2], None if noise is None else noise[0]
 
     def control_step(carry, _):
-        # y and acc: the settled state and metrics (frozen once diverged); y_run and run: the
-        # state and per-step sums the plant steps go on from (the same, unless diverged).  Two
-        # copies, so that the steps update theirs in place while the settled ones stay for
-        # settle(): restoring a state the steps had overwritten made XLA copy 16 arrays a period.
-        y_run, y, X, c, k, u_prev, queue, run, acc, phasor, ((q, w), e_noise) = carry
+        y, X, c, k, e, u_prev, queue, acc, phasor, ((q, w), e_noise) = carry
         u, u_over = _limit(q * w, cfg)
         if cfg.delay:  # apply the oldest queued command, queue this one
             u, queue = queue[0], queue[1:] + (u,)
@@ -607,14 +588,12 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         acc = acc.hold(u, u_prev, u_over, at_limit, cfg.control_every)
         if phasor is not None:  # the sinusoid one step before the first step's midpoint
             phasor = _anchor(sc.disturbance, phasor, k // cfg.control_every, (k.astype(dt.dtype) - 0.5) * dt)
-        inner = (y_run, k, run, (u, e_noise, c, phasor))
+        inner = (y, k, e, acc, (u, e_noise, c, phasor))
         if cfg.control_every == 1:
             inner, _ = plant_step(inner, jnp.zeros((), jnp.int32))
         else:
             inner, _ = jax.lax.scan(plant_step, inner, jnp.arange(cfg.control_every), unroll=cfg.unroll)
-        y_run, k_end, run, (*_, phasor) = inner
-        y, acc = settle(y, y_run, c, k, acc, run)
-        k = k_end
+        y, k, e, acc, (*_, phasor) = inner
         # The reference runs on (it does not depend on the plant) unless the run has diverged.
         X_new = _chen_period(X, sc.chen, h)
         X = tuple(jnp.where(acc.diverged, a, b) for a, b in zip(X, X_new))
@@ -626,7 +605,7 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
         # had two, the limit and its excess, and XLA recomputed the law in each), and the factors
         # give the same bits at any batch size (the product fused with the law did not, in a tanh
         # row of the sweep; tests/test_sweep.py).
-        return (y_run, y, X, _taylor(ref), k, u, queue, run, acc, phasor, command(y, ref, k)), None
+        return (y, X, _taylor(ref), k, e, u, queue, acc, phasor, command(y, ref, k)), None
 
     if cfg.checkpoint:
         # The reference at the period's end (its Chen step and Lie derivatives, which do not
@@ -637,10 +616,10 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
 
     def record_step(carry, _):
         carry, _ = jax.lax.scan(control_step, carry, None, per_rec)
-        return carry, (jnp.stack((*carry[1], *carry[2])), carry[4])
+        return carry, (jnp.stack((*carry[0], *carry[1])), carry[3])
 
-    acc0 = Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL)
-    carry0 = (ys0[:-3], ys0[:-3], ys0[-3:], _taylor(ref0), jnp.zeros((), jnp.int32), u0, (u0,) * cfg.delay, acc0, acc0,
+    carry0 = (ys0[:-3], ys0[-3:], _taylor(ref0), jnp.zeros((), jnp.int32), ys0[0] - ref0[0], u0, (u0,) * cfg.delay,
+              Accumulator.zeros(dtype, pressures=n_plant == N_PHYSICAL),
               None if sc.disturbance is None else sc.disturbance.phasor(-0.5 * dt),
               command(ys0[:-3], ref0, jnp.zeros((), jnp.int32)))
     (*_, acc, _, _), rec = jax.lax.scan(record_step, carry0, None, n_rec)

@@ -52,18 +52,16 @@ class Accumulator:
     min_p: float | None = None  # chamber pressures: physical plant only
     max_p: float | None = None
 
-    #: The fields :meth:`step` adds to at every plant step (the others are per controller sample).
-    STEP_FIELDS = ("sum_e2", "max_e", "sum_te", "max_x3", "sum_x3_over2", "max_x1", "min_p", "max_p")
-
     @staticmethod
     def zeros(dtype, pressures: bool = False) -> "Accumulator":
         z = jnp.zeros((), dtype)
         p = (jnp.full((), jnp.inf, dtype), jnp.full((), -jnp.inf, dtype)) if pressures else (None, None)
         return Accumulator(z, z, z, z, z, z, z, z, z, jnp.zeros((), bool), z, *p)
 
-    def step(self, t, e, x3, Ps, x3_margin, x1=0.0, pressures=None) -> "Accumulator":
+    def step(self, t, e, x3, Ps, x3_margin, diverged, x1=0.0, pressures=None) -> "Accumulator":
         """Add one plant step: time t [s], error e [m], |x3| and Ps [Pa], the allowed |x3|/Ps,
-        piston position x1 [m] and, on the physical plant, the chamber pressures (P1, P2) [Pa].
+        divergence, piston position x1 [m] and, on the physical plant, the chamber pressures
+        (P1, P2) [Pa].
 
         ``max_x3`` keeps max |x3| [Pa], divided by Ps in :meth:`finish`: the same number as the
         max of |x3|/Ps (rounding a quotient is monotone in its numerator), and the divide is then
@@ -85,27 +83,7 @@ class Accumulator:
             sum_te=self.sum_te + t * ae,
             max_x3=jnp.maximum(self.max_x3, x3),
             sum_x3_over2=self.sum_x3_over2 + over * over,
-        )
-
-    def with_steps(self, other: "Accumulator") -> "Accumulator":
-        """This accumulator with the per-step sums (:data:`STEP_FIELDS`) of ``other``."""
-        return dataclasses.replace(self, **{f: getattr(other, f) for f in self.STEP_FIELDS})
-
-    def frozen(self, n: int, k0, dt, e, x3, Ps, x3_margin) -> "Accumulator":
-        """Add plant steps k0 + 1 … k0 + n of a frozen state (error e [m], |x3| [Pa]), marked
-        diverged: what n calls of :meth:`step` add at times (k0 + j)·dt, in closed form (up to
-        rounding; |x1| and the chamber pressures of the frozen state are already counted)."""
-        ae = jnp.abs(e)
-        over = at_least(x3 / Ps - x3_margin, 0.0)
-        t_sum = dt * (n * k0.astype(ae.dtype) + n * (n + 1) / 2)  # Σ_j (k0 + j)·dt
-        return dataclasses.replace(
-            self,
-            sum_e2=self.sum_e2 + n * e * e,
-            max_e=jnp.maximum(self.max_e, ae),
-            sum_te=self.sum_te + t_sum * ae,
-            max_x3=jnp.maximum(self.max_x3, x3),
-            sum_x3_over2=self.sum_x3_over2 + n * over * over,
-            diverged=jnp.ones_like(self.diverged),
+            diverged=diverged,
         )
 
     def hold(self, u, u_prev, u_over, at_limit, n: int) -> "Accumulator":
@@ -159,10 +137,8 @@ class Metrics:
         max_abs_x1: max |x1| [m] (how far the piston travels; the physical plant's end stops).
         min_chamber_pressure, max_chamber_pressure: min and max of P1, P2 over the run [Pa]
             (physical plant; ``None`` on the paper plant, which has no chamber pressures).
-        diverged: state became non-finite or left the bounds (``SimConfig.max_position``,
-            ``max_pressure_ratio``) at some plant step; the state is frozen from the start of
-            that step's controller period on (every metric then adds the frozen state's
-            values), so every metric stays finite.
+        diverged: state became non-finite or left the bounds; the state is frozen from then on,
+            so every metric stays finite.
     """
 
     rms_error: float

@@ -1,5 +1,3 @@
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +20,6 @@ from ehajax import (
     simulate_batch,
     stack_scenarios,
 )
-from ehajax.metrics import Accumulator
 
 # Chen's equilibrium (√(b(2c−a)), √(b(2c−a)), 2c−a) is a fixed point of eq (28): a constant
 # set-point, where disturbance rejection and error decay can be read off cleanly.
@@ -192,48 +189,6 @@ def test_divergence_is_flagged_and_never_nan():
     assert agg["n_diverged"] == 1 and np.isfinite(agg["rms_error"]["mean"])
     bound = simulate(g, PAPER, SimConfig(T=0.01, dt=1e-5, max_position=1e-3)).metrics
     assert bool(bound.diverged)
-    # a 10 kHz controller: divergence is settled once per period, with 10 steps in it
-    zoh = simulate(g, blow, SimConfig(T=0.01, dt=1e-5, control_every=10, dtype="float32")).metrics
-    assert bool(zoh.diverged)
-    assert all(np.all(np.isfinite(np.asarray(v, float))) for v in zoh.as_dict().values())
-
-
-def test_divergence_is_found_at_its_step_and_freezes_the_state_at_its_period_start():
-    """Divergence is settled once per controller period, from the running max of |x1| over
-    every step: a run bounded by max_position is the free run up to the start of the period in
-    which |x1| first exceeded the bound, at any of its steps, and frozen there."""
-    g = paper_placed_gains()
-    kw = dict(dt=1e-5, control_every=10, friction="hard", u_max=0.01)
-    free = simulate(g, PAPER, SimConfig(T=0.02, record_every=10, **kw)).trajectory.x
-    x1 = np.abs(np.asarray(free[:, 0]))
-    bound = float(0.5 * (x1[0] + x1.max()))  # crossed on the way to the max
-    bounded = simulate(g, PAPER, SimConfig(T=0.02, record_every=10, max_position=bound, **kw))
-    assert bool(bounded.metrics.diverged)
-    assert all(np.all(np.isfinite(np.asarray(v, float))) for v in bounded.metrics.as_dict().values())
-    x = np.asarray(bounded.trajectory.x)
-    same = np.all(x == x[-1], axis=1)
-    m = len(x) - int(np.argmax(~same[::-1]))  # the frozen tail: recorded samples m, m + 1, …
-    assert 1 <= m < len(x) - 1
-    np.testing.assert_array_equal(x[:m + 1], np.asarray(free[:m + 1]))
-    # period m + 1 (steps 10m+1 … 10m+10) is the first with a step beyond the bound
-    h = kw["control_every"] * kw["dt"]
-    before = simulate(g, PAPER, SimConfig(T=m * h, **kw)).metrics.max_abs_x1
-    through = simulate(g, PAPER, SimConfig(T=(m + 1) * h, **kw)).metrics.max_abs_x1
-    assert float(before) <= bound < float(through)
-
-
-def test_frozen_steps_add_what_as_many_steps_at_the_frozen_state_would():
-    acc = Accumulator.zeros(jnp.float64)
-    acc = acc.step(3e-4, 1e-3, 9.5e6, 1.03e7, 0.9, x1=0.02).hold(jnp.float64(0.004), 0.0, 0.001, jnp.array(False), 10)
-    n, k0, e, x3 = 10, 37, -2e-3, 9.8e6
-    stepped = acc
-    for j in range(1, n + 1):
-        stepped = stepped.step((k0 + j) * 1e-5, e, x3, 1.03e7, 0.9, x1=0.0)
-    frozen = acc.frozen(n, jnp.int32(k0), 1e-5, e, x3, 1.03e7, 0.9)
-    assert bool(frozen.diverged) and not bool(stepped.diverged)
-    for f in dataclasses.fields(Accumulator):
-        if f.name != "diverged" and getattr(acc, f.name) is not None:
-            assert float(getattr(frozen, f.name)) == pytest.approx(float(getattr(stepped, f.name)), rel=1e-12), f.name
 
 
 def _fd_check(f, x, h_rel=1e-5):

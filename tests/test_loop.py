@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -189,6 +191,32 @@ def test_divergence_is_flagged_and_never_nan():
     assert agg["n_diverged"] == 1 and np.isfinite(agg["rms_error"]["mean"])
     bound = simulate(g, PAPER, SimConfig(T=0.01, dt=1e-5, max_position=1e-3)).metrics
     assert bool(bound.diverged)
+    zoh = simulate(g, blow, SimConfig(T=0.01, dt=1e-5, control_every=10, dtype="float32")).metrics
+    assert bool(zoh.diverged)
+    assert all(np.all(np.isfinite(np.asarray(v, float))) for v in zoh.as_dict().values())
+
+
+@pytest.mark.parametrize("checkpoint", [False, True])
+def test_gradients_stay_finite_with_diverging_scenarios_in_the_batch(checkpoint):
+    """One overflowing and one overloaded scenario beside a sound one: the batch's gradient, in
+    reverse mode too, is finite.  The loop freezes a run at its last passing state at every
+    step, so no step is computed from an overflowed state: a freeze once per controller period
+    (faster, README speed section) gave NaN here in reverse mode, 0 × ∞ in the backward pass of
+    the steps it discarded."""
+    g0 = paper_placed_gains(switch="tanh", phi=1e3)
+    blow = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(alpha=1e38))
+    heavy = Scenario(chen0=jnp.array(PAPER_CHEN_START), plant=PlantParams(M=1e5))
+    batch = stack_scenarios([PAPER, blow, heavy])
+    cfg = SimConfig(T=0.01, dt=1e-5, control_every=10, friction="smooth", dtype="float32", checkpoint=checkpoint)
+
+    def mse(k3):
+        return jnp.mean(simulate_batch(dataclasses.replace(g0, k3=k3), batch, cfg).metrics.mse)
+
+    assert np.asarray(simulate_batch(g0, batch, cfg).metrics.diverged).tolist() == [False, True, True]
+    k3 = jnp.float32(g0.k3)
+    assert np.isfinite(float(jax.grad(mse)(k3)))
+    if not checkpoint:
+        assert float(jax.jacfwd(mse)(k3)) == pytest.approx(float(jax.grad(mse)(k3)), rel=1e-3)
 
 
 def _fd_check(f, x, h_rel=1e-5):

@@ -128,7 +128,7 @@ def test_reproduce_on_the_physical_plant_says_so(tmp_path):
 
 
 def test_xla_flags_add_device_count_and_keep_what_the_user_set():
-    from tuning.cli import _has_avx512, xla_flags
+    from tuning.host import _has_avx512, xla_flags
 
     f = xla_flags("")
     assert "--xla_force_host_platform_device_count=" in f

@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .host import use_host_cores
+
 __all__ = ["main"]
 
 
@@ -628,40 +630,6 @@ def _bench(a) -> int:
           f"grad/forward {r['grad_over_forward']:.2f} ({r['grad_mode']})  grad mem {r['grad_peak_mem_gib']:.3f} GiB  "
           f"wall {r['wall_s']:.0f} s -> {out / name}.json")
     return 0
-
-
-def _has_avx512() -> bool:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return " avx512f" in f.read()
-    except OSError:
-        return False
-
-
-def xla_flags(flags: str = "") -> str:
-    """``flags`` (an ``XLA_FLAGS`` value) with what :func:`use_host_cores` adds to it."""
-    import os
-
-    if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        flags = f"{flags} --xla_force_host_platform_device_count={n}"
-    if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
-        flags = f"{flags} --xla_cpu_prefer_vector_width=512"
-    return flags.strip()
-
-
-def use_host_cores() -> None:
-    """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded, and
-    on a CPU with AVX-512 let XLA use 512-bit vectors (``--xla_cpu_prefer_vector_width=512``:
-    its default is 256; on this project's CI machine the paper plant's loop ran 1.1-1.2x faster
-    with it in an A/B run, the physical plant 1.6x in one run).
-
-    Respects a device count or vector width the user already put in ``XLA_FLAGS``; has no
-    effect once JAX has initialised its backend (as inside the test process).
-    """
-    import os
-
-    os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""))
 
 
 def main(argv=None) -> int:

@@ -214,9 +214,10 @@ def test_gradients_stay_finite_with_diverging_scenarios_in_the_batch(checkpoint)
 
     assert np.asarray(simulate_batch(g0, batch, cfg).metrics.diverged).tolist() == [False, True, True]
     k3 = jnp.float32(g0.k3)
-    assert np.isfinite(float(jax.grad(mse)(k3)))
+    reverse = float(jax.grad(mse)(k3))
+    assert np.isfinite(reverse)
     if not checkpoint:
-        assert float(jax.jacfwd(mse)(k3)) == pytest.approx(float(jax.grad(mse)(k3)), rel=1e-3)
+        assert float(jax.jacfwd(mse)(k3)) == pytest.approx(reverse, rel=1e-3)
 
 
 def _fd_check(f, x, h_rel=1e-5):

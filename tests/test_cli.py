@@ -160,6 +160,39 @@ def test_xla_flags_add_device_count_and_keep_what_the_user_set():
     assert xla_flags(mine) == mine
 
 
+def test_the_host_record_names_the_cpu_its_widest_vectors_and_its_cores(monkeypatch):
+    """`eha bench` and `eha sweep` record the CPU beside their timings (:func:`tuning.host.describe`)."""
+    import tuning.host as host
+    from tuning.bench import _host
+
+    info = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+            "model name\t: AMD EPYC 7B13\nflags\t\t: fpu sse4_2 avx avx2 fma\n")
+    monkeypatch.setattr(host, "_cpuinfo", lambda: info)
+    d = host.describe()
+    assert (d["cpu"], d["family_model"], d["vector_isa"]) == ("AMD EPYC 7B13", "25/1", "avx2")
+    assert d["cores"] == host._cores() >= 1
+    monkeypatch.setattr(host, "_cpuinfo", lambda: info.replace(" avx2", " avx2 avx512f"))
+    assert host.describe()["vector_isa"] == "avx512f" and host._has_avx512()
+    line = _host({**d, "l2_per_core": "512K"})
+    assert line.startswith("AMD EPYC 7B13 (family/model 25/1), ") and line.endswith("avx2, L2 512K per core")
+    monkeypatch.setattr(host, "_cpuinfo", lambda: "")  # no /proc/cpuinfo: unknowns, not an error
+    assert host.describe()["vector_isa"] is None and host.describe()["family_model"] is None
+
+
+def test_bench_splits_a_step_into_a_fixed_and_a_per_trajectory_cost():
+    from tuning.bench import step_cost
+
+    # rows timed as 3 µs per step plus 6 ns per trajectory-step, with float64 and small rows ignored
+    rows = [{"dtype": "float32", "batch": B, "ns_per_traj_step": 6.0 + 3000.0 / B, "per_step": {"kernels": 30}}
+            for B in (64, 4096, 16384, 65536)] + [{"dtype": "float64", "batch": 4096, "ns_per_traj_step": 99.0}]
+    c = step_cost(rows)
+    assert c["batches"] == [4096, 16384, 65536]
+    assert c["marginal_ns_per_traj_step"] == pytest.approx(6.0) and c["fixed_us_per_step"] == pytest.approx(3.0)
+    assert c["fixed_ns_per_kernel"] == pytest.approx(100.0) and c["best_batch"] == 65536
+    assert c["fixed_share_at_best_batch"] == pytest.approx(3000.0 / (65536 * 6.0 + 3000.0))
+    assert step_cost(rows[:2]) is None  # one row of batch >= 4096: no line
+
+
 def test_the_flags_eha_sets_exist_in_the_installed_jaxlib():
     # an unknown flag in XLA_FLAGS aborts the process, so the ones eha adds must be known
     from tuning.bench import FLAG_SETS, xla_cpu_flags

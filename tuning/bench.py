@@ -19,6 +19,7 @@ import numpy as np
 
 import ehajax as eh
 
+from .host import describe
 from .objective import Objective, evaluate, scenario_set, spread
 from .optimize import GRAD_MODES, grad_fn, jacfwd_config, value_and_grad
 from .space import Space
@@ -191,6 +192,26 @@ def forward_table(quick: bool, progress) -> list[dict]:
             rows.append(_forward(B, _steps(B, quick), dtype, DEFAULT, repeats=FORWARD_REPEATS))
             progress(f"forward {dtype} B={B}: {rows[-1]['ns_per_traj_step']:.1f} ns/traj-step")
     return rows
+
+
+def step_cost(rows: list[dict], min_batch: int = 4096) -> dict | None:
+    """The forward's cost per plant step split into a part fixed per step and a part per
+    trajectory: a least-squares line through (B, B·ns_per_traj_step) over the float32 rows of
+    batch >= ``min_batch``.  The slope is what a trajectory-step costs however large the batch
+    (the kernels' own work), the intercept what a step costs whatever the batch (the runtime's
+    per-kernel cost); ``None`` with fewer than two such rows."""
+    big = [r for r in rows if r["dtype"] == "float32" and r["batch"] >= min_batch]
+    if len(big) < 2:
+        return None
+    B = np.array([r["batch"] for r in big], float)
+    slope, intercept = np.polyfit(B, B * np.array([r["ns_per_traj_step"] for r in big]), 1)
+    kernels = big[0].get("per_step", {}).get("kernels")
+    best = min(big, key=lambda r: r["ns_per_traj_step"])
+    return {"batches": [int(b) for b in B], "marginal_ns_per_traj_step": float(slope),
+            "fixed_us_per_step": float(intercept) / 1e3,
+            "fixed_ns_per_kernel": float(intercept) / kernels if kernels else None,
+            "fixed_share_at_best_batch": float(intercept) / (best["batch"] * best["ns_per_traj_step"]),
+            "best_batch": best["batch"]}
 
 
 def duration_table(quick: bool, progress, B: int = 4096) -> list[dict]:
@@ -522,6 +543,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "best_long_grad_over_forward": grad["modes"][best_mode]["over_forward"],
         "compile_s": max(r["compile_s"] for r in fwd),
         "best_batch": min(f32_big, key=lambda r: r["ns_per_traj_step"])["batch"],
+        "forward_step_cost": step_cost(fwd),
         "sweep_ns_per_traj_step": sweep[0]["ns_per_traj_step"],
         "physical_ns_per_traj_step": plants["rows"]["physical"]["ns_per_traj_step"],
         "physical_over_paper": plants["physical_over_paper"],
@@ -531,7 +553,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         **head,
         "targets": {k: {"target": f"{op} {v:g}", "met": met[k]} for k, (op, v) in TARGETS.items()},
         "quick": quick, "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
-        "device_kind": jax.devices()[0].device_kind,
+        "device_kind": jax.devices()[0].device_kind, "host": describe(),
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0, "section_wall_s": walls,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "forward": fwd, "duration": duration, "unroll": unroll, "flags": flags, "sweep": sweep, "plants": plants,
@@ -544,12 +566,19 @@ def _per_step(row: dict) -> str:
     return "—" if not k else f"{k['kernels']:g} ({k['array_reads']:g})"
 
 
+def _host(h: dict) -> str:
+    """One line of :func:`tuning.host.describe`: ``AMD EPYC (family/model 25/1), 2 cores, avx2, L2 512K``."""
+    return (f"{h.get('cpu') or '?'}" + (f" (family/model {h['family_model']})" if h.get("family_model") else "")
+            + f", {h.get('cores', '?')} cores, {h.get('vector_isa') or 'no AVX'}"
+            + (f", L2 {h['l2_per_core']} per core" if h.get("l2_per_core") else ""))
+
+
 def markdown(r: dict) -> str:
     lines = [
         f"# eha bench{' --quick' if r['quick'] else ''}",
         "",
         f"{r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}), jax {r['jax']}, ehajax {r['ehajax']}, "
-        f"wall {r['wall_s']:.0f} s"
+        + (f"host {_host(r['host'])}, " if r.get("host") else "") + f"wall {r['wall_s']:.0f} s"
         + (" (" + ", ".join(f"{k} {v:.0f}" for k, v in r["section_wall_s"].items()) + " s)" if "section_wall_s" in r else "")
         + ". Regenerate with `eha bench`.",
         "",
@@ -569,6 +598,14 @@ def markdown(r: dict) -> str:
         lines.append(f"| {f['dtype']} | {f['batch']} | {f['steps']} | {f['ns_per_traj_step']:.2f} | "
                      f"{f['traj_s_per_s']:.1f} | {f.get('xla_mem_mib', float('nan')):.3g} | {f['compile_s']:.2f} | "
                      f"{_per_step(f)} |")
+    c = r.get("forward_step_cost")
+    if c:
+        lines += ["", f"A line through the float32 rows of batch {c['batches'][0]}–{c['batches'][-1]} (time per plant "
+                  f"step against batch): **{c['marginal_ns_per_traj_step']:.2f} ns per trajectory-step** however large "
+                  f"the batch, plus {c['fixed_us_per_step']:.1f} µs per step whatever the batch"
+                  + (f" ({c['fixed_ns_per_kernel']:.0f} ns per kernel)" if c.get("fixed_ns_per_kernel") else "")
+                  + f"; the fixed part is {100 * c['fixed_share_at_best_batch']:.0f} % of a step at batch "
+                    f"{c['best_batch']}."]
     if "duration" in r:
         d = r["duration"]
         lines += ["", f"## Simulated time (same setting, float32, batch {d[0]['batch']})", "",

@@ -1,26 +1,66 @@
-"""What `eha` sets on the host before JAX starts: every CPU core a JAX device, and 512-bit
-vectors where the CPU has AVX-512 (``XLA_FLAGS``)."""
+"""What `eha` sets on the host before JAX starts (every CPU core a JAX device, and 512-bit
+vectors where the CPU has AVX-512: ``XLA_FLAGS``), and what it records about the host beside
+its timings (:func:`describe`)."""
 
 from __future__ import annotations
 
 import os
+import platform
 
-__all__ = ["xla_flags", "use_host_cores"]
+__all__ = ["xla_flags", "use_host_cores", "describe"]
+
+
+def _cpuinfo() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return f.read()
+    except OSError:
+        return ""
 
 
 def _has_avx512() -> bool:
+    return " avx512f" in _cpuinfo()
+
+
+def _field(info: str, name: str) -> str | None:
+    for line in info.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == name:
+            return value.strip()
+    return None
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def describe() -> dict:
+    """The host's CPU as a timing depends on it: model name, vendor family and model numbers
+    (a virtual machine's model name may not name the generation), the cores this process may
+    use, its widest x86 vector extension, and its per-core L2 cache (Linux; ``None`` where
+    unknown).
+
+    The same code ran at 4.5 ns per trajectory-step on one 2-core machine and 7 on another
+    (README, Speed), so every `eha bench` and `eha sweep` record says which CPU it ran on.
+    """
+    info = _cpuinfo()
+    flags = set((_field(info, "flags") or "").split())
+    isa = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), None)
     try:
-        with open("/proc/cpuinfo") as f:
-            return " avx512f" in f.read()
+        with open("/sys/devices/system/cpu/cpu0/cache/index2/size") as f:
+            l2 = f.read().strip()
     except OSError:
-        return False
+        l2 = None
+    family, model = _field(info, "cpu family"), _field(info, "model")
+    return {"cpu": _field(info, "model name") or platform.processor() or None,
+            "family_model": f"{family}/{model}" if family and model else None, "machine": platform.machine(),
+            "cores": _cores(), "vector_isa": isa, "l2_per_core": l2}
 
 
 def xla_flags(flags: str = "") -> str:
     """``flags`` (an ``XLA_FLAGS`` value) with what :func:`use_host_cores` adds to it."""
     if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        flags = f"{flags} --xla_force_host_platform_device_count={n}"
+        flags = f"{flags} --xla_force_host_platform_device_count={_cores()}"
     if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
         flags = f"{flags} --xla_cpu_prefer_vector_width=512"
     return flags.strip()

@@ -37,6 +37,7 @@ import numpy as np
 import ehajax as eh
 
 from . import distributed as dist
+from .host import describe
 from .io import atomic_save_npz, atomic_write_json, atomic_write_text
 from .sweep_summary import SAMPLE_METRICS, SENS_GAINS, markdown, samples_csv, summarise
 from .table import gains_from_row, gains_json, load
@@ -410,7 +411,7 @@ def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = F
     run = {"wall_s": wall, "compute_s": time.perf_counter() - t_run, "simulated_trajectory_s": traj_s,
            "throughput_traj_s_per_s": traj_s / max(wall, 1e-9), "chunks_run": int((~done).sum()),
            "chunks_resumed": int(done.sum()), "chunk": c, "chunk_sizing": sizing, "devices": n_dev,
-           "processes": jax.process_count(), "platform": jax.devices()[0].platform,
+           "processes": jax.process_count(), "platform": jax.devices()[0].platform, "host": describe(),
            "ns_per_traj_step": runner.ns_per_traj_step(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
     atomic_write_json(out / "run.json", run)
     ns = run["ns_per_traj_step"]

@@ -41,6 +41,7 @@ import numpy as np
 
 import ehajax as eh
 
+from .host import describe
 from .io import atomic_write_json, atomic_write_text
 from .objective import Objective, Weights, evaluate, scenario_set, spread
 from .robust import failure_summary, plant_batch, with_budget_batch
@@ -418,7 +419,9 @@ def tune(s: TuneSettings, out: Path, plant=eh.PlantParams(), friction=eh.Frictio
         "chattering_budgets": [_budget_label(b) for b in s.budgets],
         "weights": dataclasses.asdict(s.weights), "version": eh.__version__, "git_commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "jax": jax.__version__, "wall_s": time.perf_counter() - t_start,
+        # the CPU too: XLA compiles the descent's float32 kernels for it, and their rounding moves the
+        # tuned rows from one CPU to another (README, Tuning)
+        "jax": jax.__version__, "host": describe(), "wall_s": time.perf_counter() - t_start,
     }
     text = dumps_json(provenance, rows)
     table = json.loads(text)

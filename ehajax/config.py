@@ -24,10 +24,11 @@ import importlib.resources
 import tomllib
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from .gains import PAPER_EIGS, Gains, place
-from .loop import SimConfig
+from .loop import Scenario, SimConfig
 from .params import FrictionParams, PlantParams
 from .physical import HydraulicParams, derived
 from .reference import AXES, PAPER_CHEN_START, ChenParams
@@ -62,6 +63,12 @@ class Setup:
     axis: int
     chen_start: tuple
     hydraulics: HydraulicParams = HydraulicParams()
+
+    def scenario(self, axis: int | None = None) -> Scenario:
+        """The one-trajectory :class:`Scenario` of this setup: its Chen start, plant, friction,
+        reference and hydraulic parameters, on its reference axis or on ``axis`` (0, 1, 2 = x, y, z)."""
+        return Scenario(chen0=jnp.asarray(self.chen_start), axis=self.axis if axis is None else axis, plant=self.plant,
+                        friction=self.friction, chen=self.chen, hydraulics=self.hydraulics)
 
 
 def _float(section, key, v):

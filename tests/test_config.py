@@ -42,3 +42,15 @@ def test_bad_toml(tmp_path):
     f.write_text("[plant\nm = 1")
     with pytest.raises(ValueError, match="invalid TOML"):
         load_config(f)
+
+
+def test_a_setup_gives_its_scenario_on_its_axis_or_another():
+    import numpy as np
+
+    s = config_from_dict({"reference": {"axis": "y", "chen_start": [1.0, 2.0, 3.0]}, "plant": {"M": 120.0},
+                          "sim": {"plant": "physical"}, "hydraulics": {"stroke": 0.08}})
+    sc = s.scenario()
+    assert sc.axis == 1 and np.asarray(sc.chen0).tolist() == [1.0, 2.0, 3.0]
+    assert (sc.plant, sc.friction, sc.chen, sc.hydraulics) == (s.plant, s.friction, s.chen, s.hydraulics)
+    assert float(sc.plant.M) == 120.0 and float(sc.hydraulics.stroke) == 0.08
+    assert s.scenario(axis=2).axis == 2 and s.scenario(axis=2).chen0 is not sc.chen0

@@ -52,6 +52,20 @@ def test_objective_gradient_matches_finite_differences(mode):
         assert float(g[i]) == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(f(th))))
 
 
+def test_check_grad_compares_the_tuners_gradient_with_central_differences():
+    """`eha check-grad`'s check (tuning.gradcheck): the tanh law with its branch, log k4/φ a
+    parameter, the controller at 10 kHz; jacfwd within 1e-4 of the central differences."""
+    from tuning.gradcheck import gradient_check
+
+    c = gradient_check(eh.paper_placed_gains(phi=1e3), T=0.02)
+    assert c.names == tuple(Space("eigs", tune_phi=True).names) and c.autodiff.shape == (6,)
+    assert np.all(np.abs(c.autodiff) > 0) and c.worst < 1e-4, c.rel_error
+    g = eh.paper_placed_gains(phi=1e3)
+    np.testing.assert_array_equal(c.theta, Space("eigs", tune_phi=True).theta(g))
+    with pytest.raises(ValueError, match="must be > 0"):
+        gradient_check(eh.paper_placed_gains(phi=1e3), eps=0.0)
+
+
 def test_jacfwd_runs_its_loop_at_two_steps_per_iteration_with_the_same_value_and_gradient():
     from tuning.optimize import FWD_UNROLL, for_jacfwd, value_and_grad
 

@@ -28,8 +28,8 @@ import numpy as np
 import ehajax as eh
 from tuning.ccode import FILES, CSpec, render
 
-__all__ = ["compiler", "build", "Compiled", "random_inputs", "law_mismatch", "closed_loop", "verify", "CFLAGS",
-           "TOLERANCE", "LOOP_TOLERANCE"]
+__all__ = ["compiler", "build", "Compiled", "random_inputs", "law_mismatch", "closed_loop", "verify",
+           "heldout_scenario", "CFLAGS", "TOLERANCE", "LOOP_TOLERANCE"]
 
 CFLAGS = ("-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-O2", "-fPIC", "-shared")
 _SHIM = """#include <stddef.h>
@@ -186,6 +186,16 @@ def closed_loop(lib: Compiled, spec: CSpec, scenario: eh.Scenario, T: float = 1.
     u_applied = np.concatenate([np.repeat(u_sim[:1], spec.delay), u_sim[: n - spec.delay]]) if spec.delay else u_sim
     return {"rms_c": rms_c, "rms_sim": rms_sim, "rel_diff": abs(rms_c - rms_sim) / rms_sim,
             "max_du": float(np.max(np.abs(u_c - u_applied))), "samples": n}
+
+
+def heldout_scenario(table: dict, row: int | None, spec: CSpec) -> eh.Scenario:
+    """The closed-loop check's scenario for row ``row`` (default 0) of a gain table: held-out
+    Chen segment 0 of the table's held-out seed on the x axis, the export's plant model at the
+    middle of the row's M condition (300 N without one)."""
+    prov = table.get("provenance") or {}
+    lo, hi = ((table["rows"][row or 0].get("condition") or {}).get("M") or [300.0, 300.0])[:2]
+    X = eh.sample_segments(1, seed=int((prov.get("heldout") or {}).get("seed", 0)), split="heldout")
+    return eh.Scenario(chen0=X[0], axis=0, plant=dataclasses.replace(spec.model, M=0.5 * (lo + hi)))
 
 
 def verify(spec: CSpec, scenario: eh.Scenario, n: int = 10_000, T: float = 1.0, say=print) -> bool:

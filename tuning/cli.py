@@ -274,7 +274,7 @@ def _parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="measure forward/gradient speed, baselines and step-size accuracy",
                        description="Benchmark the batched loop; writes bench.json and bench.md (see README).")
-    b.add_argument("--quick", action="store_true", help="shorter runs of every section (3.5 min here against 6 for the full run)")
+    b.add_argument("--quick", action="store_true", help="shorter runs of every section (a smoke test of the bench; its figures are noisier)")
     b.add_argument("--json", metavar="OUT", help="also write the figures to this JSON file")
     b.add_argument("--out", default="results/bench", help="folder for bench.json / bench.md (default results/bench)")
     b.set_defaults(run=_bench)
@@ -326,7 +326,6 @@ def _simulate(a) -> int:
     import dataclasses
 
     import jax
-    import jax.numpy as jnp
 
     import ehajax as eh
     from tuning.table import eigs_json, gains_json
@@ -335,8 +334,7 @@ def _simulate(a) -> int:
     sim = setup.sim
     if a.plot:
         sim = sim.recording(sim.n_steps // 2000)  # about 2000 samples for the figure
-    sc = eh.Scenario(chen0=jnp.asarray(setup.chen_start), axis=setup.axis, plant=setup.plant,
-                     friction=setup.friction, chen=setup.chen, hydraulics=setup.hydraulics)
+    sc = setup.scenario()
     res = eh.simulate(setup.gains, sc, sim)
     out = res.metrics.as_dict()
     out["gains"] = gains_json(setup.gains)
@@ -521,22 +519,15 @@ def _export_c(a, table) -> int:
     print(f"{spec.gains.switch} law, {spec.rate_hz:g} Hz, delay {spec.delay} sample(s), {limit}, {spec.precision}")
     if not a.check:
         return 0
-    import dataclasses
-
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import ehajax as eh
-    from tuning.ccheck import compiler, verify
+    from tuning.ccheck import compiler, heldout_scenario, verify
 
     if compiler() is None:
         raise ValueError("--check needs a C compiler: none found (set CC, or install cc/gcc/clang)")
-    prov = table.get("provenance") or {}
-    row = table["rows"][a.row or 0]
-    lo, hi = ((row.get("condition") or {}).get("M") or [300.0, 300.0])[:2]
-    X = eh.sample_segments(1, seed=int((prov.get("heldout") or {}).get("seed", 0)), split="heldout")
-    scenario = eh.Scenario(chen0=X[0], axis=0, plant=dataclasses.replace(spec.model, M=0.5 * (lo + hi)))
-    print(f"checking with {compiler()} on held-out segment 0 (x axis, M = {0.5 * (lo + hi):g} N, hard friction)")
+    scenario = heldout_scenario(table, a.row, spec)
+    print(f"checking with {compiler()} on held-out segment 0 (x axis, M = {float(scenario.plant.M):g} N, hard friction)")
     return 0 if verify(spec, scenario) else 1
 
 
@@ -544,11 +535,8 @@ def _check_grad(a) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
     import ehajax as eh
-    from tuning.objective import Objective, scenario_set
-    from tuning.space import Space
+    from tuning.gradcheck import gradient_check
 
     if a.gains:
         from tuning.table import gains_from_row, load_row
@@ -558,27 +546,13 @@ def _check_grad(a) -> int:
         g0 = eh.paper_placed_gains(phi=1e3)
     if a.phi is not None:
         g0 = g0.replace(phi=a.phi)
-    # the smoothed law at the row's φ; log(k4/φ) is a parameter too
-    space = Space(a.space, tune_phi=True)
-    sc, _ = scenario_set(1, 0, "train", [300.0], dtype=np.float64)
-    cfg = eh.SimConfig(T=a.T, dt=1e-5, control_every=eh.SimConfig.control_every_for(a.control_rate, 1e-5),
-                       friction="smooth", u_max=0.01, dtype="float64")
-    obj = Objective(space, sc, cfg, switch="tanh", branch=g0.branch)
-    theta = space.theta(g0)
-    f = jax.jit(lambda th: obj(th))
-    ad = np.asarray(jax.jit(jax.jacfwd(lambda th: obj(th)))(theta))
-    print(f"objective {float(f(theta)):.6e} at {space.describe(theta)}  (T = {a.T} s, phi = {float(g0.phi):g}, "
+    c = gradient_check(g0, a.space, a.T, a.control_rate, a.eps)
+    print(f"objective {c.value:.6e} at {c.space.describe(c.theta)}  (T = {a.T} s, phi = {float(g0.phi):g}, "
           f"{a.control_rate:g} Hz, +-10 mA, tanh, branch {g0.branch:g} m, float64)")
     print(f"{'parameter':>10} {'autodiff':>14} {'central FD':>14} {'rel. error':>10}")
-    worst = 0.0
-    for i, name in enumerate(space.names):
-        e = np.zeros_like(theta)
-        e[i] = a.eps
-        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * a.eps)
-        rel = abs(ad[i] - fd) / max(abs(fd), 1e-12)
-        worst = max(worst, rel)
-        print(f"{'log ' + name:>10} {ad[i]:14.6e} {fd:14.6e} {rel:10.2e}")
-    print(f"worst relative error {worst:.2e}")
+    for name, ad, fd, rel in zip(c.names, c.autodiff, c.central, c.rel_error):
+        print(f"{'log ' + name:>10} {ad:14.6e} {fd:14.6e} {rel:10.2e}")
+    print(f"worst relative error {c.worst:.2e}")
     return 0
 
 

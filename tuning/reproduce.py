@@ -11,8 +11,6 @@ import csv
 import io
 from pathlib import Path
 
-import jax.numpy as jnp
-
 import ehajax as eh
 
 from .io import atomic_write_json, atomic_write_text
@@ -40,8 +38,7 @@ def reproduce(config: dict, out: Path) -> list[dict]:
     rows = []
     for axis, fig_name in FIGS.items():
         runs = []
-        sc = eh.Scenario(chen0=jnp.asarray(setup.chen_start), axis=eh.AXES[axis], plant=setup.plant,
-                         friction=setup.friction, chen=setup.chen, hydraulics=setup.hydraulics)
+        sc = setup.scenario(eh.AXES[axis])
         for name, (label, make) in DESIGNS.items():
             g = make(setup.plant)
             res = eh.simulate(g, sc, sim)

@@ -190,7 +190,7 @@ def test_bench_splits_a_step_into_a_fixed_and_a_per_trajectory_cost():
     assert c["marginal_ns_per_traj_step"] == pytest.approx(6.0) and c["fixed_us_per_step"] == pytest.approx(3.0)
     assert c["fixed_ns_per_kernel"] == pytest.approx(100.0) and c["best_batch"] == 65536
     assert c["fixed_share_at_best_batch"] == pytest.approx(3000.0 / (65536 * 6.0 + 3000.0))
-    assert step_cost(rows[:2]) is None  # one row of batch >= 4096: no line
+    assert step_cost(rows[:2]) is None  # one row of batch >= 1024: no line
 
 
 def test_the_flags_eha_sets_exist_in_the_installed_jaxlib():

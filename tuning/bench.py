@@ -194,17 +194,20 @@ def forward_table(quick: bool, progress) -> list[dict]:
     return rows
 
 
-def step_cost(rows: list[dict], min_batch: int = 4096) -> dict | None:
+def step_cost(rows: list[dict], min_batch: int = 1024) -> dict | None:
     """The forward's cost per plant step split into a part fixed per step and a part per
-    trajectory: a least-squares line through (B, B·ns_per_traj_step) over the float32 rows of
-    batch >= ``min_batch``.  The slope is what a trajectory-step costs however large the batch
-    (the kernels' own work), the intercept what a step costs whatever the batch (the runtime's
-    per-kernel cost); ``None`` with fewer than two such rows."""
+    trajectory: a line through (B, B·ns_per_traj_step) over the float32 rows of batch
+    >= ``min_batch``, least squares weighted by 1/time, so that each row counts by its relative
+    error (unweighted, the largest batches' noise set the intercept, at times below zero).  The
+    slope is what a trajectory-step costs however large the batch (the kernels' own work), the
+    intercept what a step costs whatever the batch (the runtime's per-kernel cost); ``None``
+    with fewer than two such rows."""
     big = [r for r in rows if r["dtype"] == "float32" and r["batch"] >= min_batch]
     if len(big) < 2:
         return None
     B = np.array([r["batch"] for r in big], float)
-    slope, intercept = np.polyfit(B, B * np.array([r["ns_per_traj_step"] for r in big]), 1)
+    t = B * np.array([r["ns_per_traj_step"] for r in big])
+    slope, intercept = np.polyfit(B, t, 1, w=1.0 / t)
     kernels = big[0].get("per_step", {}).get("kernels")
     best = min(big, key=lambda r: r["ns_per_traj_step"])
     return {"batches": [int(b) for b in B], "marginal_ns_per_traj_step": float(slope),
@@ -601,8 +604,9 @@ def markdown(r: dict) -> str:
     c = r.get("forward_step_cost")
     if c:
         lines += ["", f"A line through the float32 rows of batch {c['batches'][0]}–{c['batches'][-1]} (time per plant "
-                  f"step against batch): **{c['marginal_ns_per_traj_step']:.2f} ns per trajectory-step** however large "
-                  f"the batch, plus {c['fixed_us_per_step']:.1f} µs per step whatever the batch"
+                  f"step against batch, least squares on relative error): "
+                  f"**{c['marginal_ns_per_traj_step']:.2f} ns per trajectory-step** however large the batch, "
+                  f"plus {c['fixed_us_per_step']:.1f} µs per step whatever the batch"
                   + (f" ({c['fixed_ns_per_kernel']:.0f} ns per kernel)" if c.get("fixed_ns_per_kernel") else "")
                   + f"; the fixed part is {100 * c['fixed_share_at_best_batch']:.0f} % of a step at batch "
                     f"{c['best_batch']}."]

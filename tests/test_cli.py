@@ -163,8 +163,6 @@ def test_xla_flags_add_device_count_and_keep_what_the_user_set():
 def test_the_host_record_names_the_cpu_its_widest_vectors_and_its_cores(monkeypatch):
     """`eha bench` and `eha sweep` record the CPU beside their timings (:func:`tuning.host.describe`)."""
     import tuning.host as host
-    from tuning.bench import _host
-
     info = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
             "model name\t: AMD EPYC 7B13\nflags\t\t: fpu sse4_2 avx avx2 fma\n")
     monkeypatch.setattr(host, "_cpuinfo", lambda: info)
@@ -173,7 +171,7 @@ def test_the_host_record_names_the_cpu_its_widest_vectors_and_its_cores(monkeypa
     assert d["cores"] == host._cores() >= 1
     monkeypatch.setattr(host, "_cpuinfo", lambda: info.replace(" avx2", " avx2 avx512f"))
     assert host.describe()["vector_isa"] == "avx512f" and host._has_avx512()
-    line = _host({**d, "l2_per_core": "512K"})
+    line = host.summary({**d, "l2_per_core": "512K"})
     assert line.startswith("AMD EPYC 7B13 (family/model 25/1), ") and line.endswith("avx2, L2 512K per core")
     monkeypatch.setattr(host, "_cpuinfo", lambda: "")  # no /proc/cpuinfo: unknowns, not an error
     assert host.describe()["vector_isa"] is None and host.describe()["family_model"] is None

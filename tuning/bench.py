@@ -19,7 +19,7 @@ import numpy as np
 
 import ehajax as eh
 
-from .host import describe
+from .host import describe, summary
 from .objective import Objective, evaluate, scenario_set, spread
 from .optimize import GRAD_MODES, grad_fn, jacfwd_config, value_and_grad
 from .space import Space
@@ -569,19 +569,12 @@ def _per_step(row: dict) -> str:
     return "—" if not k else f"{k['kernels']:g} ({k['array_reads']:g})"
 
 
-def _host(h: dict) -> str:
-    """One line of :func:`tuning.host.describe`: ``AMD EPYC (family/model 25/1), 2 cores, avx2, L2 512K``."""
-    return (f"{h.get('cpu') or '?'}" + (f" (family/model {h['family_model']})" if h.get("family_model") else "")
-            + f", {h.get('cores', '?')} cores, {h.get('vector_isa') or 'no AVX'}"
-            + (f", L2 {h['l2_per_core']} per core" if h.get("l2_per_core") else ""))
-
-
 def markdown(r: dict) -> str:
     lines = [
         f"# eha bench{' --quick' if r['quick'] else ''}",
         "",
         f"{r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}), jax {r['jax']}, ehajax {r['ehajax']}, "
-        + (f"host {_host(r['host'])}, " if r.get("host") else "") + f"wall {r['wall_s']:.0f} s"
+        + (f"host {summary(r['host'])}, " if r.get("host") else "") + f"wall {r['wall_s']:.0f} s"
         + (" (" + ", ".join(f"{k} {v:.0f}" for k, v in r["section_wall_s"].items()) + " s)" if "section_wall_s" in r else "")
         + ". Regenerate with `eha bench`.",
         "",

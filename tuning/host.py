@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 import platform
 
-__all__ = ["xla_flags", "use_host_cores", "describe"]
+__all__ = ["xla_flags", "use_host_cores", "describe", "summary"]
 
 
 def _cpuinfo() -> str:
@@ -77,3 +77,10 @@ def use_host_cores() -> None:
     effect once JAX has initialised its backend (as inside the test process).
     """
     os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""))
+
+
+def summary(h: dict) -> str:
+    """One line of a :func:`describe` record: ``AMD EPYC (family/model 25/1), 2 cores, avx2, L2 512K per core``."""
+    return (f"{h.get('cpu') or '?'}" + (f" (family/model {h['family_model']})" if h.get("family_model") else "")
+            + f", {h.get('cores', '?')} cores, {h.get('vector_isa') or 'no AVX'}"
+            + (f", L2 {h['l2_per_core']} per core" if h.get("l2_per_core") else ""))

@@ -8,6 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .host import summary  # noqa: E402
 from .io import atomic_savefig  # noqa: E402
 from .sweep_summary import SENS_GAINS, failed, rank_correlation  # noqa: E402
 
@@ -240,7 +241,8 @@ def bench_figure(r: dict, path) -> None:
         a.grid(True, which="both", alpha=0.3)
     ax[0].legend(fontsize=8)
     ax[2].legend(fontsize=8)
-    fig.suptitle(f"eha bench: {r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}), "
+    host = f"; {summary(r['host'])}" if r.get("host") else ""
+    fig.suptitle(f"eha bench: {r['devices']} {r['platform']} device(s) ({r.get('device_kind', '?')}{host}), "
                  f"float32 unless marked, 10 kHz ZOH, hard friction, sign law", fontsize=10)
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=120)

@@ -163,6 +163,7 @@ def test_xla_flags_add_device_count_and_keep_what_the_user_set():
 def test_the_host_record_names_the_cpu_its_widest_vectors_and_its_cores(monkeypatch):
     """`eha bench` and `eha sweep` record the CPU beside their timings (:func:`tuning.host.describe`)."""
     import tuning.host as host
+
     info = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
             "model name\t: AMD EPYC 7B13\nflags\t\t: fpu sse4_2 avx avx2 fma\n")
     monkeypatch.setattr(host, "_cpuinfo", lambda: info)

@@ -274,7 +274,8 @@ def _parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="measure forward/gradient speed, baselines and step-size accuracy",
                        description="Benchmark the batched loop; writes bench.json and bench.md (see README).")
-    b.add_argument("--quick", action="store_true", help="shorter runs of every section (a smoke test of the bench; its figures are noisier)")
+    b.add_argument("--quick", action="store_true",
+                   help="shorter runs of every section (a smoke test of the bench; its figures are noisier)")
     b.add_argument("--json", metavar="OUT", help="also write the figures to this JSON file")
     b.add_argument("--out", default="results/bench", help="folder for bench.json / bench.md (default results/bench)")
     b.set_defaults(run=_bench)

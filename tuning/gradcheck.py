@@ -1,6 +1,6 @@
 """Autodiff against central finite differences of the tuning objective (``eha check-grad``).
 
-The check runs in float64 on a short segment of the smoothed loop (tanh law at the row's φ,
+The check runs in float64 on a short segment (one per axis) of the smoothed loop (tanh law at the row's φ,
 smooth friction, ±10 mA, the controller at ``control_rate``), in the log-space parameters the
 tuner descends (:class:`tuning.space.Space` with log k4/φ), so it tests the gradient the tuner
 uses, through the same loop.
@@ -42,8 +42,8 @@ class GradCheck:
 def gradient_check(gains: eh.Gains, space: str = "eigs", T: float = 0.05, control_rate: float = 1e4,
                    eps: float = 1e-6) -> GradCheck:
     """Compare ``jax.jacfwd`` of the tuning objective with central differences of step ``eps`` in
-    log-space at ``gains`` (their φ and branch), on one training segment (x axis, M = 300 N) of
-    ``T`` seconds at dt = 1e-5 s.
+    log-space at ``gains`` (their φ and branch), on the first training segment on each axis
+    (x, y, z) at M = 300 N, ``T`` seconds at dt = 1e-5 s.
 
     Needs float64 (``jax_enable_x64``; a ``ValueError`` otherwise): in float32 the differences'
     rounding, not the derivative, would set the error.  The ZOH loop is rough at steps much

@@ -1,9 +1,9 @@
 """Autodiff against central finite differences of the tuning objective (``eha check-grad``).
 
-The check runs in float64 on a short segment (one per axis) of the smoothed loop (tanh law at the row's φ,
-smooth friction, ±10 mA, the controller at ``control_rate``), in the log-space parameters the
-tuner descends (:class:`tuning.space.Space` with log k4/φ), so it tests the gradient the tuner
-uses, through the same loop.
+The check runs in float64 on a short segment per axis of the smoothed loop (tanh law at the
+row's φ, smooth friction, ±10 mA, the controller at ``control_rate``), in the log-space
+parameters the tuner descends (:class:`tuning.space.Space` with log k4/φ), so it tests the
+gradient the tuner uses, through the same loop.
 """
 
 from __future__ import annotations

@@ -16,6 +16,7 @@ import numpy as np
 import ehajax as eh
 
 from .objective import Objective, scenario_set
+from .optimize import grad_fn
 from .space import Space
 
 __all__ = ["GradCheck", "gradient_check"]
@@ -41,9 +42,10 @@ class GradCheck:
 
 def gradient_check(gains: eh.Gains, space: str = "eigs", T: float = 0.05, control_rate: float = 1e4,
                    eps: float = 1e-6) -> GradCheck:
-    """Compare ``jax.jacfwd`` of the tuning objective with central differences of step ``eps`` in
-    log-space at ``gains`` (their φ and branch), on the first training segment on each axis
-    (x, y, z) at M = 300 N, ``T`` seconds at dt = 1e-5 s.
+    """Compare the tuner's ``jacfwd`` gradient of the tuning objective (:func:`tuning.optimize.grad_fn`,
+    the loop as the tuner runs it) with central differences of step ``eps`` in log-space at
+    ``gains`` (their φ and branch), on the first training segment on each axis (x, y, z) at
+    M = 300 N, ``T`` seconds at dt = 1e-5 s.
 
     Needs float64 (``jax_enable_x64``; a ``ValueError`` otherwise): in float32 the differences'
     rounding, not the derivative, would set the error.  The ZOH loop is rough at steps much
@@ -60,11 +62,12 @@ def gradient_check(gains: eh.Gains, space: str = "eigs", T: float = 0.05, contro
     obj = Objective(sp, sc, cfg, switch="tanh", branch=gains.branch)
     theta = np.asarray(sp.theta(gains), np.float64)
     f = jax.jit(lambda th: obj(th))
-    ad = np.asarray(jax.jit(jax.jacfwd(lambda th: obj(th)))(theta))
+    value, ad = grad_fn(obj, "fwd")(theta)  # the tuner's own (value, jacfwd) call, one run for both
+    ad = np.asarray(ad)
     fd = np.empty_like(ad)
     for i in range(theta.size):
         e = np.zeros_like(theta)
         e[i] = eps
         fd[i] = (float(f(theta + e)) - float(f(theta - e))) / (2 * eps)
     rel = np.abs(ad - fd) / np.maximum(np.abs(fd), 1e-12)
-    return GradCheck(float(f(theta)), theta, tuple(sp.names), ad, fd, rel, sp)
+    return GradCheck(float(value), theta, tuple(sp.names), ad, fd, rel, sp)

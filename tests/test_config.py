@@ -53,4 +53,5 @@ def test_a_setup_gives_its_scenario_on_its_axis_or_another():
     assert sc.axis == 1 and np.asarray(sc.chen0).tolist() == [1.0, 2.0, 3.0]
     assert (sc.plant, sc.friction, sc.chen, sc.hydraulics) == (s.plant, s.friction, s.chen, s.hydraulics)
     assert float(sc.plant.M) == 120.0 and float(sc.hydraulics.stroke) == 0.08
-    assert s.scenario(axis=2).axis == 2 and s.scenario(axis=2).chen0 is not sc.chen0
+    other = s.scenario(axis=2)  # another axis, the rest of the setup the same
+    assert other.axis == 2 and np.asarray(other.chen0).tolist() == [1.0, 2.0, 3.0] and other.plant == s.plant

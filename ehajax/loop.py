@@ -18,6 +18,7 @@ only.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -683,11 +684,29 @@ def pad_batch(tree, multiple: int):
     return jax.tree_util.tree_map(pad, tree, batch_in_axes(tree), is_leaf=lambda a: a is None), n
 
 
+@functools.lru_cache(maxsize=None)
+def pad_per_device() -> int:
+    """Trajectories per device a :func:`simulate_batch` batch is padded to a multiple of: the
+    float32 lanes of the widest vectors XLA:CPU may use here, 16 where the CPU has AVX-512 (read
+    from ``/proc/cpuinfo``), else 8 (AVX2; a multiple of NEON's 4 and of float64's lanes)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return 16 if "avx512f" in f.read().split() else 8
+    except OSError:
+        return 16
+
+
 def _batched(gains, scenarios, config):
-    # XLA:CPU ran the loop 1.6-2.3x slower per trajectory-step on an odd batch than on its even
-    # neighbours (B = 1025, 2049, 2051, 2053, 4095, 4097; one device, the same HLO): the batch
-    # is padded to an even count per device by repeating the last scenario, and the copies dropped.
-    (gains, scenarios), n = pad_batch((gains, scenarios), 2 * jax.device_count())
+    # The batch is padded by repeating its last scenario, and the copies dropped, to a multiple
+    # of the vector lanes per device, for three reasons.  Where XLA:CPU compiles a small loop
+    # into one function (`eha` sets that threshold, tuning.host.SMALL_LOOP_BYTES), the elements
+    # past the last full vector of each array go through scalar code, which rounds some results
+    # apart from the vector lanes' (a sweep's tanh elasticities moved in the 7th digit with the
+    # call split in pieces of 10) and costs more than the vectors: `eha tune`'s 36 trajectories
+    # per device ran slower than 40 (forward 21.8 against 14.9 ms, its jacfwd 98.5 against 59.3;
+    # one process, alternating).  And XLA:CPU ran the loop 1.6-2.3x slower per trajectory-step on
+    # an odd batch than on its even neighbours (B = 1025, 2049, 2051, 2053, 4095, 4097).
+    (gains, scenarios), n = pad_batch((gains, scenarios), pad_per_device() * jax.device_count())
     out = jax.vmap(rollout, in_axes=(batch_in_axes(gains), batch_in_axes(scenarios), None))(gains, scenarios, config)
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
@@ -698,9 +717,10 @@ simulate_batch.__doc__ = """Jitted ``vmap`` of :func:`rollout` over a batch of s
 Every leaf of ``scenarios`` or ``gains`` with a leading batch axis (``chen0`` of shape (B, 3),
 ``plant.M`` of shape (B,), ``gains.k3`` of shape (B,), …) is mapped; leaves without one are
 shared by the whole batch.  Shapes, not values, decide recompilation, so any batch of the same
-shapes reuses the compiled loop.  A batch that is not a multiple of twice the device count is
-padded inside (repeating its last scenario) and the copies dropped from the result: XLA:CPU ran
-an odd batch per device 1.6-2.3x slower."""
+shapes reuses the compiled loop.  A batch that is not a multiple of :func:`pad_per_device`
+per device is padded inside (repeating its last scenario) and the copies dropped from the
+result, so that a trajectory's metrics do not depend on the batch it is in or its place there
+(XLA:CPU also ran an odd batch per device 1.6-2.3x slower)."""
 
 
 def stack_scenarios(scenarios) -> Scenario:

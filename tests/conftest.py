@@ -4,6 +4,10 @@ The session compiles into a persistent compilation cache of its own (a fresh fol
 exit): many tests run the same programs through fresh ``jax.jit`` wrappers (a tune per test, the
 CLI in a subprocess), and XLA:CPU compiling was about half of their time (a tiny tune: 77
 compiles, 60 of its 120 s).  Every program is still compiled once per session.
+
+The tests' XLA runs small loops as one compiled function, as `eha` has it
+(:data:`tuning.host.SMALL_LOOP_BYTES`), here and in the tests' subprocesses, so that what they
+check is what `eha` runs.
 """
 
 import atexit
@@ -17,6 +21,10 @@ import tempfile
 import jax
 import pytest
 
+from tuning.host import SMALL_LOOP_BYTES, with_small_loops
+
+# before JAX starts its backend (the first array); a subprocess inherits it, and `eha` keeps it
+os.environ["XLA_FLAGS"] = with_small_loops(os.environ.get("XLA_FLAGS", ""), SMALL_LOOP_BYTES)
 jax.config.update("jax_enable_x64", True)
 
 _CACHE = tempfile.mkdtemp(prefix="ehajax-test-jax-cache-")
@@ -35,7 +43,8 @@ def on_host_devices():
     (a device count is fixed once JAX starts, so not in this process); its last line of stdout,
     parsed as JSON."""
     def run(n_dev: int, script: str):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}", "JAX_PLATFORMS": "cpu"}
+        flags = with_small_loops(f"--xla_force_host_platform_device_count={n_dev}", SMALL_LOOP_BYTES)
+        env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
         out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
 

@@ -164,13 +164,45 @@ def test_reproduce_on_the_physical_plant_says_so(tmp_path):
 
 
 def test_xla_flags_add_device_count_and_keep_what_the_user_set():
-    from tuning.host import _has_avx512, xla_flags
+    from tuning.host import _has_avx512, with_small_loops, xla_flags
 
     f = xla_flags("")
     assert "--xla_force_host_platform_device_count=" in f
     assert ("--xla_cpu_prefer_vector_width=512" in f) == _has_avx512()
-    mine = "--xla_force_host_platform_device_count=1 --xla_cpu_prefer_vector_width=256"
+    assert "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1048576" in f
+    mine = ("--xla_force_host_platform_device_count=1 --xla_cpu_prefer_vector_width=256"
+            " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0")
     assert xla_flags(mine) == mine
+    theirs = xla_flags("--xla_backend_extra_options=xla_cpu_disable_tiled_emitter")
+    assert ("--xla_backend_extra_options=xla_cpu_disable_tiled_emitter,"
+            "xla_cpu_small_while_loop_byte_threshold=1048576") in theirs
+    assert with_small_loops(theirs, 0).count("xla_cpu_small_while_loop_byte_threshold=") == 1
+    assert "xla_cpu_disable_tiled_emitter,xla_cpu_small_while_loop_byte_threshold=0 " in with_small_loops(theirs, 0) + " "
+
+
+def test_small_loops_compile_into_one_function_as_eha_sets_it():
+    """The backend option :func:`tuning.host.xla_flags` adds is one this jaxlib reads: with it
+    (this test process has it, as `eha` does) XLA wraps a small while loop in a call it compiles
+    whole, and a large loop keeps its kernels as the runtime's tasks; without it (XLA's own
+    threshold, in a fresh process) the small loop is not wrapped either."""
+    import os
+    import subprocess
+    import sys
+
+    import jax
+    import jax.numpy as jnp
+
+    def hoisted(n):
+        f = jax.jit(lambda x: jax.lax.fori_loop(0, 100, lambda i, y: jnp.sin(y) * 1.5 + y, x))
+        return "xla_cpu_small_call" in f.lower(jnp.zeros(n, jnp.float32)).compile().as_text()
+
+    assert hoisted(4096) and not hoisted(1 << 20)
+    script = ("import jax, jax.numpy as jnp; f = jax.jit(lambda x: jax.lax.fori_loop(0, 100, "
+              "lambda i, y: jnp.sin(y) * 1.5 + y, x)); "
+              "print('xla_cpu_small_call' in f.lower(jnp.zeros(4096)).compile().as_text())")
+    env = {**os.environ, "XLA_FLAGS": "", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-1] == "False"
 
 
 def test_the_host_record_names_the_cpu_its_widest_vectors_and_its_cores(monkeypatch):

@@ -116,12 +116,13 @@ SHARDED_POPULATION = r"""
 import json, re, jax, jax.numpy as jnp, numpy as np, ehajax as eh
 from tuning.objective import Objective, evaluate, spread
 from tuning.space import Space
-sc = spread(eh.Scenario(chen0=jnp.asarray(eh.sample_segments(4, seed=2), jnp.float32), axis=jnp.asarray(np.arange(4) % 3),
-                        plant=eh.PlantParams(M=jnp.linspace(0.0, 600.0, 4))))
+sc = spread(eh.Scenario(chen0=jnp.asarray(eh.sample_segments(8, seed=2), jnp.float32), axis=jnp.asarray(np.arange(8) % 3),
+                        plant=eh.PlantParams(M=jnp.linspace(0.0, 600.0, 8))))
 space = Space("eigs")
 obj = Objective(space, sc, eh.SimConfig(T=0.002, dt=5e-5, control_every=2, friction="smooth", u_max=0.01))
 pop = jnp.asarray(np.stack([space.theta(eh.paper_placed_gains()), space.theta(eh.place(np.array([-50., -60, -70]), eh.PlantParams())),
-                            space.theta(eh.place(np.array([-80., -90, -100]), eh.PlantParams()))]), jnp.float32)
+                            space.theta(eh.place(np.array([-80., -90, -100]), eh.PlantParams())),
+                            space.theta(eh.place(np.array([-40., -45, -50]), eh.PlantParams()))]), jnp.float32)
 hlo = evaluate.lower(obj, pop, 1e3, sc).compile().as_text()
 print(json.dumps({"vectors": sorted({int(n) for n in re.findall(r"f32\[(\d+)\]", hlo)}),
                   "all_gather": "all-gather(" in hlo,
@@ -132,10 +133,12 @@ print(json.dumps({"vectors": sorted({int(n) for n in re.findall(r"f32\[(\d+)\]",
 
 def test_a_population_on_a_sharded_batch_runs_sharded(on_host_devices):
     """P θ on a batch sharded over 2 devices: each device runs its own scenarios for every θ
-    (vectors of P·B/2 = 6), with no all-gather; the values are each θ's own.  Laid out θ-major,
-    the batch could not be split like its input: XLA gathered it and each device ran all 12."""
+    (vectors of P·B/2 = 16), with no all-gather; the values are each θ's own.  Laid out θ-major,
+    the batch could not be split like its input: XLA gathered it and each device ran all 32.
+    (4 θ × 8 scenarios: 16 a device is a multiple of the lanes simulate_batch pads to, so
+    nothing is padded; a batch that is not is padded and resharded once, before the loop.)"""
     out = on_host_devices(2, SHARDED_POPULATION)
-    assert max(out["vectors"]) == 6 and not out["all_gather"]
+    assert max(out["vectors"]) == 16 and not out["all_gather"]
     assert out["pop"] == pytest.approx(out["single"], rel=1e-5)
 
 

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import os
+import subprocess
+import sys
 import time
 
 import jax
@@ -18,7 +21,7 @@ import numpy as np
 
 import ehajax as eh
 
-from .host import describe
+from .host import SMALL_LOOP_BYTES, describe, with_small_loops
 from .objective import Objective, evaluate, scenario_set, spread
 from .optimize import GRAD_MODES, grad_fn, jacfwd_config, value_and_grad
 from .space import Space
@@ -155,7 +158,14 @@ def _timed(g, sc, cfg, repeats: int = 3) -> dict:
         "batch": B, "dtype": cfg.dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t, "repeats": repeats,
         "ns_per_traj_step": 1e9 * t / steps, "traj_steps_per_s": steps / t,
         "traj_s_per_s": steps * cfg.dt / t, "xla_mem_mib": mem / 2**20, "per_step": loop_kernels(compiled, cfg),
+        "whole_loop": compiled_whole(compiled),
     }
+
+
+def compiled_whole(compiled) -> bool:
+    """Whether XLA:CPU compiled a program's loop into one function (a loop under the small-loop
+    threshold, :data:`tuning.host.SMALL_LOOP_BYTES`) rather than running its kernels as tasks."""
+    return "xla_cpu_small_call" in compiled.as_text()
 
 
 def _forward(B: int, n_steps: int, dtype: str, cfg_kw: dict, switch: str = "sign", repeats: int = 3) -> dict:
@@ -391,6 +401,16 @@ def gradient_table(quick: bool, progress, B: int = 256) -> dict:
     return {"batch": B, "steps": base.n_steps, "parameters": list(Space("eigs").names), "modes": out}
 
 
+def _tuning_problem():
+    """``eha tune``'s default problem: its settings, training batch (spread over the devices),
+    parameter space (tanh row, φ tuned) and θ at the paper design."""
+    s = TuneSettings()
+    train, _ = scenario_set(s.segments, s.seed, "train", conditions(s)[0]["train_M"])
+    space = Space(s.space, s.complex_pair, tune_phi=True)
+    theta = jnp.asarray(space.theta(eh.paper_placed_gains().replace(phi=s.phi0, branch=s.branch)), jnp.float32)
+    return s, spread(train), space, theta
+
+
 def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> dict:
     """Gradient ÷ forward on ``eha tune``'s default problem as it runs: the :class:`TuneSettings`
     defaults (its first condition's segments × 3 axes × M values, one segment of
@@ -400,11 +420,7 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
     :data:`tuning.optimize.GRAD_MODES` is timed against the forward objective in alternation
     (best of ``rounds``); ``rev`` with the checkpoint, as ``eha tune --grad-mode rev`` runs it.
     """
-    s = TuneSettings()
-    train, _ = scenario_set(s.segments, s.seed, "train", conditions(s)[0]["train_M"])
-    train = spread(train)
-    space = Space(s.space, s.complex_pair, tune_phi=True)
-    theta = jnp.asarray(space.theta(eh.paper_placed_gains().replace(phi=s.phi0, branch=s.branch)), jnp.float32)
+    s, train, space, theta = _tuning_problem()
     compiled, cfgs, objs, calls = {}, {}, {}, {}
     for mode in ("forward", *GRAD_MODES):
         cfgs[mode] = dataclasses.replace(training_config(s), checkpoint=mode == "rev")
@@ -417,7 +433,8 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
         calls[mode] = functools.partial(compiled[mode], obj, theta, None, train)
     best = _alternating(calls, rounds)
     modes = {m: {"run_s": best[m], "over_forward": best[m] / best["forward"],
-                 "per_step": loop_kernels(compiled[m], jacfwd_config(cfgs[m]) if m == "fwd" else cfgs[m])}
+                 "per_step": loop_kernels(compiled[m], jacfwd_config(cfgs[m]) if m == "fwd" else cfgs[m]),
+                 "whole_loop": compiled_whole(compiled[m])}
              for m in compiled}
     grads = {m: np.asarray(calls[m]()[1], np.float64) for m in GRAD_MODES}
     ref = grads[s.grad_mode]
@@ -440,6 +457,54 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
     return {"default_mode": s.grad_mode, "budget": budget, "batch": B, "T": cfg.T,
             "dt": cfg.dt, "control_every": cfg.control_every, "steps": n, "friction": cfg.friction,
             "parameters": list(space.names), "modes": modes, "population": population}
+
+
+def small_loop_timings(quick: bool) -> dict:
+    """What :func:`small_loops_table` times in each of its subprocesses, under the ``XLA_FLAGS``
+    it was started with: ``eha tune``'s default problem, its forward objective and ``jacfwd``
+    gradient (alternating, best of 7), and the bench's default forward at batch 64, 1024 and
+    16 384 (best of 3); and whether XLA compiled each one's loop whole."""
+    s, train, space, theta = _tuning_problem()
+    obj = Objective(space, train, training_config(s), s.weights, s.objective, switch="tanh", branch=s.branch,
+                    budget=0.5)
+    compiled = {"forward": evaluate.lower(obj, theta, None, train).compile(),
+                "jacfwd": value_and_grad.lower(obj, theta, None, train, "fwd").compile()}
+    best = _alternating({m: functools.partial(c, obj, theta, None, train) for m, c in compiled.items()}, 7)
+    out = {"tune": {m: {"run_ms": 1e3 * best[m], "whole_loop": compiled_whole(c)} for m, c in compiled.items()}}
+    out["tune"]["jacfwd"]["over_forward"] = best["jacfwd"] / best["forward"]
+    out["forward"] = [{k: r[k] for k in ("batch", "ns_per_traj_step", "whole_loop")}
+                      for B in (64, 1024, 16384) for r in [_forward(B, _steps(B, quick) // 2, "float32", DEFAULT)]]
+    return out
+
+
+def small_loops_table(quick: bool, progress, rounds: int | None = None) -> dict:
+    """XLA:CPU's small-loop threshold (a backend option, so one per process): :func:`small_loop_timings`
+    in fresh processes with no loop compiled whole (threshold 0) and with `eha`'s
+    :data:`tuning.host.SMALL_LOOP_BYTES`, alternating (``rounds`` each; the best of each figure)."""
+    rounds = rounds or (1 if quick else 2)
+    settings = {"0 (every kernel a task)": 0, f"{SMALL_LOOP_BYTES} (eha's)": SMALL_LOOP_BYTES}
+    script = f"import json; from tuning.bench import small_loop_timings; print(json.dumps(small_loop_timings({quick})))"
+    runs = {name: [] for name in settings}
+    for _ in range(rounds):
+        for name, n in settings.items():
+            env = {**os.environ, "XLA_FLAGS": with_small_loops(os.environ.get("XLA_FLAGS", ""), n)}
+            done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+            if done.returncode:
+                raise RuntimeError(f"small-loop timing with threshold {n} failed:\n{done.stderr[-2000:]}")
+            runs[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    rows = []
+    for name, n in settings.items():
+        rs = runs[name]
+        tune = {m: {"run_ms": min(r["tune"][m]["run_ms"] for r in rs), "whole_loop": rs[0]["tune"][m]["whole_loop"]}
+                for m in ("forward", "jacfwd")}
+        tune["jacfwd"]["over_forward"] = [r["tune"]["jacfwd"]["over_forward"] for r in rs]
+        fwd = [{**f, "ns_per_traj_step": min(r["forward"][i]["ns_per_traj_step"] for r in rs)}
+               for i, f in enumerate(rs[0]["forward"])]
+        rows.append({"threshold": name, "bytes": n, "tune": tune, "forward": fwd})
+        progress(f"small-loop threshold {name}: tuning forward {tune['forward']['run_ms']:.1f} ms, "
+                 f"jacfwd {tune['jacfwd']['run_ms']:.1f} ms; forward at 64/1024/16384: "
+                 + "/".join(f"{f['ns_per_traj_step']:.1f}" for f in fwd) + " ns")
+    return {"rounds": rounds, "rows": rows}
 
 
 def baselines(quick: bool, progress) -> dict:
@@ -527,6 +592,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     plants = section("plants", plant_table, quick, progress)
     grad = section("gradient", gradient_table, quick, progress)
     tuning_grad = section("tuning_gradient", tuning_gradient_table, progress)
+    small_loops = section("small_loops", small_loops_table, quick, progress)
     base = section("baselines", baselines, quick, progress)
     steps = section("step_size", step_size_study, quick, progress)
     f32_big = [r for r in fwd if r["dtype"] == "float32" and r["batch"] >= 1024]
@@ -559,5 +625,6 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0, "section_wall_s": walls,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "forward": fwd, "duration": duration, "unroll": unroll, "flags": flags, "sweep": sweep, "plants": plants,
-        "gradient": grad, "tuning_gradient": tuning_grad, "baselines": base, "step_size": steps,
+        "gradient": grad, "tuning_gradient": tuning_grad, "small_loops": small_loops, "baselines": base,
+        "step_size": steps,
     }

@@ -16,6 +16,14 @@ def _per_step(row: dict) -> str:
     return "—" if not k else f"{k['kernels']:g} ({k['array_reads']:g})"
 
 
+def _yes(flag) -> str:
+    return "?" if flag is None else ("yes" if flag else "no")
+
+
+def _whole(row: dict) -> str:
+    return " (w)" if row.get("whole_loop") else ""
+
+
 def markdown(r: dict) -> str:
     lines = [
         f"# eha bench{' --quick' if r['quick'] else ''}",
@@ -36,11 +44,11 @@ def markdown(r: dict) -> str:
               f"XLA_FLAGS: `{r.get('xla_flags', '?')}`.", "",
               f"## Forward (10 kHz ZOH, hard friction, sign law, dt = 1e-5 s; best of {r['forward'][0].get('repeats', 3)})", "",
               "| dtype | batch | steps | ns / traj-step | traj-s / s | XLA memory MiB | compile s | kernels / step "
-              "(array reads) |", "|---|---|---|---|---|---|---|---|"]
+              "(array reads) | loop compiled whole |", "|---|---|---|---|---|---|---|---|---|"]
     for f in r["forward"]:
         lines.append(f"| {f['dtype']} | {f['batch']} | {f['steps']} | {f['ns_per_traj_step']:.2f} | "
                      f"{f['traj_s_per_s']:.1f} | {f.get('xla_mem_mib', float('nan')):.3g} | {f['compile_s']:.2f} | "
-                     f"{_per_step(f)} |")
+                     f"{_per_step(f)} | {_yes(f.get('whole_loop'))} |")
     c = r.get("forward_step_cost")
     if c:
         lines += ["", f"A line through the float32 rows of batch {c['batches'][0]}–{c['batches'][-1]} (time per plant "
@@ -97,13 +105,14 @@ def markdown(r: dict) -> str:
         lines += ["", f"## Gradient on `eha tune`'s default problem ({t['batch']} trajectories, T = {t['T']:g} s, "
                   f"dt = {t['dt']:g} s, control every {t['control_every']} steps, {t['friction']} friction, tanh row "
                   f"at {t['budget']:g} A/s; w.r.t. {', '.join(t['parameters'])})", "",
-                  "| mode | time / forward | max rel. diff vs the default | kernels / plant step (array reads) |",
-                  "|---|---|---|---|"]
+                  "| mode | ms | time / forward | max rel. diff vs the default | kernels / plant step (array reads) "
+                  "| loop compiled whole |", "|---|---|---|---|---|---|"]
         names = {"fwd": "fwd (jacfwd)", "rev": "rev (checkpoint)"}
         for m, v in t["modes"].items():
             star = " (default)" if m == t["default_mode"] else ""
-            lines.append(f"| {names.get(m, m)}{star} | {v['over_forward']:.2f} | "
-                         f"{v.get('max_rel_diff_vs_default', float('nan')):.1e} | {_per_step(v)} |")
+            lines.append(f"| {names.get(m, m)}{star} | {1e3 * v['run_s']:.1f} | {v['over_forward']:.2f} | "
+                         f"{v.get('max_rel_diff_vs_default', float('nan')):.1e} | {_per_step(v)} | "
+                         f"{_yes(v.get('whole_loop'))} |")
         lines += ["", f"Best mode of the {g['batch']}-trajectory table before this one: `{r['best_long_grad_mode']}`, "
                   f"{r['best_long_grad_over_forward']:.2f}× forward."]
         p = t.get("population")
@@ -111,6 +120,22 @@ def markdown(r: dict) -> str:
             lines += ["", f"A CEM generation on this problem ({p['population']} θ × {t['batch']} scenarios, one batch of "
                       f"{p['trajectories']}): {p['run_s']:.2f} s, {p['ns_per_traj_step']:.1f} ns / traj-step, against "
                       f"{p['one_theta_ns_per_traj_step']:.1f} for one θ's {t['batch']}."]
+    sl = r.get("small_loops")
+    if sl:
+        batches = [f["batch"] for f in sl["rows"][0]["forward"]]
+        lines += ["", "## Small loops compiled whole (XLA:CPU's `xla_cpu_small_while_loop_byte_threshold`, one "
+                  f"fresh process per setting, alternating, {sl['rounds']} each, best of each)", "",
+                  "| threshold [bytes] | tuning forward ms | tuning `jacfwd` ms | `jacfwd` ÷ forward | "
+                  + " | ".join(f"forward B={B} ns / traj-step" for B in batches) + " |",
+                  "|---|---|---|---|" + "---|" * len(batches)]
+        for x in sl["rows"]:
+            t_ = x["tune"]
+            lines.append(f"| {x['threshold']} | {t_['forward']['run_ms']:.1f}{_whole(t_['forward'])} | "
+                         f"{t_['jacfwd']['run_ms']:.1f}{_whole(t_['jacfwd'])} | "
+                         + ", ".join(f"{v:.2f}" for v in t_["jacfwd"]["over_forward"]) + " | "
+                         + " | ".join(f"{f['ns_per_traj_step']:.2f}{_whole(f)}" for f in x["forward"]) + " |")
+        lines += ["", "(w): that loop compiled into one function.  The tuning problem is the one of the table "
+                  "before (72 trajectories, 36 per device); the forward is the bench's default setting."]
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",
               "|---|---|---|",

@@ -1,13 +1,26 @@
-"""What `eha` sets on the host before JAX starts (every CPU core a JAX device, and 512-bit
-vectors where the CPU has AVX-512: ``XLA_FLAGS``), and what it records about the host beside
-its timings (:func:`describe`)."""
+"""What `eha` sets on the host before JAX starts (every CPU core a JAX device, small loops run
+as one compiled function, and 512-bit vectors where the CPU has AVX-512: ``XLA_FLAGS``), and
+what it records about the host beside its timings (:func:`describe`)."""
 
 from __future__ import annotations
 
 import os
 import platform
 
-__all__ = ["xla_flags", "use_host_cores", "describe", "summary"]
+__all__ = ["SMALL_LOOP_BYTES", "with_small_loops", "xla_flags", "use_host_cores", "describe", "summary"]
+
+#: XLA:CPU compiles a while loop that moves fewer bytes per iteration than this (its cost
+#: analysis, per device) into one function, instead of running each kernel of its body as a
+#: task of its runtime (``xla_cpu_small_while_loop_byte_threshold``, a backend option of
+#: jaxlib 0.7-0.11; none of this project's loops is under XLA's own threshold).  The runtime's
+#: cost per kernel, about 0.1 us, was most of a loop step at the tuner's 36 trajectories per
+#: core: there the forward objective ran 2.2x faster and its `jacfwd` gradient 1.6-1.7x
+#: (docs/speed-log.md, seventeenth pass).  At 1 MiB the bench's forward loop is compiled so up
+#: to about 1000 trajectories per device; above 2000 per device the kernels as tasks were as
+#: fast or faster (each large kernel runs as 2 tasks), so the sweep's chunks and a CEM
+#: generation keep them.
+SMALL_LOOP_BYTES = 1 << 20
+_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
 
 def _cpuinfo() -> str:
@@ -62,24 +75,41 @@ def describe() -> dict:
             "cores": _cores(), "vector_isa": isa, "l2_per_core": l2}
 
 
+def with_small_loops(flags: str, n_bytes: int) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with XLA:CPU's small-loop threshold set to ``n_bytes``
+    (0: no loop compiled whole), any other backend options in it kept."""
+    opt, parts, found = f"{_SMALL_LOOP_OPTION}={n_bytes}", [], False
+    for tok in flags.split():
+        key, _, value = tok.partition("=")
+        if key == "--xla_backend_extra_options":
+            kept = [o for o in value.split(",") if o and o.partition("=")[0] != _SMALL_LOOP_OPTION]
+            tok, found = f"{key}={','.join([*kept, opt])}", True
+        parts.append(tok)
+    return " ".join(parts if found else [*parts, f"--xla_backend_extra_options={opt}"])
+
+
 def xla_flags(flags: str = "") -> str:
     """``flags`` (an ``XLA_FLAGS`` value) with what :func:`use_host_cores` adds to it."""
     if "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={_cores()}"
+    if _SMALL_LOOP_OPTION not in flags:
+        flags = with_small_loops(flags, SMALL_LOOP_BYTES)
     if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
         flags = f"{flags} --xla_cpu_prefer_vector_width=512"
     return flags.strip()
 
 
 def use_host_cores() -> None:
-    """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded, and
+    """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded; run
+    a loop under :data:`SMALL_LOOP_BYTES` per iteration as one compiled function; and
     on a CPU with AVX-512 let XLA use 512-bit vectors (``--xla_cpu_prefer_vector_width=512``:
     its default is 256; on this project's CI machine, an Intel Xeon, the paper plant's loop ran
     1.1-1.2x faster with it in an A/B run, the physical plant 1.6x in one run; on an AMD EPYC
     (Zen 4) the bench's default forward 5.58 against 6.59 ns per trajectory-step).
 
-    Respects a device count or vector width the user already put in ``XLA_FLAGS``; has no
-    effect once JAX has initialised its backend (as inside the test process).
+    Respects a device count, small-loop threshold or vector width the user already put in
+    ``XLA_FLAGS`` (and keeps their other backend options); has no effect once JAX has
+    initialised its backend (as inside the test process).
     """
     os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""))
 

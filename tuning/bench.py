@@ -473,7 +473,7 @@ def small_loop_timings(quick: bool) -> dict:
     out = {"tune": {m: {"run_ms": 1e3 * best[m], "whole_loop": compiled_whole(c)} for m, c in compiled.items()}}
     out["tune"]["jacfwd"]["over_forward"] = best["jacfwd"] / best["forward"]
     out["forward"] = [{k: r[k] for k in ("batch", "ns_per_traj_step", "whole_loop")}
-                      for B in (64, 1024, 16384) for r in [_forward(B, _steps(B, quick) // 2, "float32", DEFAULT)]]
+                      for B in (64, 1024, 16384) for r in [_forward(B, _steps(B, quick) // 20 * 10, "float32", DEFAULT)]]
     return out
 
 

@@ -135,7 +135,9 @@ def markdown(r: dict) -> str:
                          + ", ".join(f"{v:.2f}" for v in t_["jacfwd"]["over_forward"]) + " | "
                          + " | ".join(f"{f['ns_per_traj_step']:.2f}{_whole(f)}" for f in x["forward"]) + " |")
         lines += ["", "(w): that loop compiled into one function.  The tuning problem is the one of the table "
-                  "before (72 trajectories, 36 per device); the forward is the bench's default setting."]
+                  "before; the forward is the bench's default setting.  Each setting runs in a fresh process "
+                  "without `jax_enable_x64`, as `eha tune` runs; the tables above run in the bench's own "
+                  "process, which enables it for its float64 rows."]
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",
               "|---|---|---|",

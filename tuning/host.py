@@ -11,14 +11,15 @@ __all__ = ["SMALL_LOOP_BYTES", "with_small_loops", "xla_flags", "use_host_cores"
 
 #: XLA:CPU compiles a while loop that moves fewer bytes per iteration than this (its cost
 #: analysis, per device) into one function, instead of running each kernel of its body as a
-#: task of its runtime (``xla_cpu_small_while_loop_byte_threshold``, a backend option of
-#: jaxlib 0.7-0.11; none of this project's loops is under XLA's own threshold).  The runtime's
+#: task of its runtime (``xla_cpu_small_while_loop_byte_threshold``, a backend option the
+#: installed jaxlib reads, as tests/test_cli.py checks; none of this project's loops is under
+#: XLA's own threshold).  The runtime's
 #: cost per kernel, about 0.1 us, was most of a loop step at the tuner's 36 trajectories per
-#: core: there the forward objective ran 2.2x faster and its `jacfwd` gradient 1.6-1.7x
+#: core: there the forward objective ran 2.1-2.3x faster and its `jacfwd` gradient 1.6-1.7x
 #: (docs/speed-log.md, seventeenth pass).  At 1 MiB the bench's forward loop is compiled so up
-#: to about 1000 trajectories per device; above 2000 per device the kernels as tasks were as
-#: fast or faster (each large kernel runs as 2 tasks), so the sweep's chunks and a CEM
-#: generation keep them.
+#: to about 1000 trajectories per device; from 2000 per device on the kernels as tasks were as
+#: fast or faster (at 32 768 per device 1.4x faster), so the sweep's calls and a CEM generation
+#: keep them.
 SMALL_LOOP_BYTES = 1 << 20
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 

@@ -43,6 +43,7 @@ from .loop import (
     initial_state,
     measure,
     pad_batch,
+    pad_per_device,
     rollout,
     simulate,
     simulate_batch,

@@ -52,6 +52,7 @@ __all__ = [
     "stack_scenarios",
     "batch_size",
     "pad_batch",
+    "pad_per_device",
     "batch_in_axes",
     "N_STATE",
     "PLANTS",

@@ -189,17 +189,16 @@ def test_small_loops_compile_into_one_function_as_eha_sets_it():
     import subprocess
     import sys
 
-    import jax
-    import jax.numpy as jnp
-
-    def hoisted(n):
-        f = jax.jit(lambda x: jax.lax.fori_loop(0, 100, lambda i, y: jnp.sin(y) * 1.5 + y, x))
-        return "xla_cpu_small_call" in f.lower(jnp.zeros(n, jnp.float32)).compile().as_text()
-
-    assert hoisted(4096) and not hoisted(1 << 20)
-    script = ("import jax, jax.numpy as jnp; f = jax.jit(lambda x: jax.lax.fori_loop(0, 100, "
-              "lambda i, y: jnp.sin(y) * 1.5 + y, x)); "
-              "print('xla_cpu_small_call' in f.lower(jnp.zeros(4096)).compile().as_text())")
+    # one probe, run here and in the fresh process: a loop of n float32 elements, wrapped or not
+    probe = ("import jax, jax.numpy as jnp\n"
+             "from tuning.bench import compiled_whole\n"
+             "def wrapped(n):\n"
+             "    f = jax.jit(lambda x: jax.lax.fori_loop(0, 100, lambda i, y: jnp.sin(y) * 1.5 + y, x))\n"
+             "    return compiled_whole(f.lower(jnp.zeros(n, jnp.float32)).compile())\n")
+    here = {}
+    exec(probe, here)
+    assert here["wrapped"](4096) and not here["wrapped"](1 << 20)
+    script = probe + "print(wrapped(4096))"
     env = {**os.environ, "XLA_FLAGS": "", "JAX_PLATFORMS": "cpu"}
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split()[-1] == "False"

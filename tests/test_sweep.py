@@ -293,3 +293,22 @@ def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
         e = (np.log(up) - np.log(dn)) / (np.log1p(0.05) - np.log1p(-0.05))
         np.testing.assert_allclose(out[f"t{j}_elasticity"][:2, SENS_GAINS.index("k3")], e, rtol=1e-4, atol=1e-6)
         assert np.isnan(out[f"t{j}_elasticity"][2:]).all()
+
+
+def test_calls_are_whole_vectors_per_device():
+    """`eha sweep` sizes its simulator calls in whole vectors per device, so no call is padded
+    again inside ``simulate_batch``: at most ``--device-batch`` per device (or what fits), at
+    least one vector."""
+    from types import SimpleNamespace
+
+    import ehajax as eh
+    from tuning.sweep import _call_batch
+
+    lanes = eh.pad_per_device()
+    assert lanes in (8, 16)
+    for per_dev, n_dev, fit in ((6144, 2, None), (1000, 2, None), (3, 2, None), (None, 4, 777), (100, 1, 50)):
+        b = _call_batch(SimpleNamespace(device_batch=per_dev), n_dev, "cpu", fit)
+        step = lanes * n_dev
+        assert b % step == 0 and b >= step
+        assert b <= max(step, min(x for x in ((per_dev or 6144) * n_dev, fit) if x))
+    assert _call_batch(SimpleNamespace(device_batch=None), 2, "gpu", None) is None

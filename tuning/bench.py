@@ -99,8 +99,13 @@ def _spread(sc):
     return eh.shard_batch(padded), n
 
 
+def _hlo(compiled) -> str:
+    """The optimised HLO text of a compiled program (or that text itself, read once by the caller)."""
+    return compiled if isinstance(compiled, str) else compiled.as_text()
+
+
 def loop_kernels(compiled, cfg: eh.SimConfig) -> dict | None:
-    """What XLA:CPU runs per plant step of a compiled loop: the kernels (fusions, copies, ...) in
+    """What XLA:CPU runs per plant step of a compiled loop (or of its :func:`_hlo` text): the kernels (fusions, copies, ...) in
     the bodies of its innermost loops over a controller period (``control_every`` steps; in
     reverse mode the forward and the backward ones together), and how many array operands they
     read (XLA recomputes a shared cheap intermediate in each kernel that needs it rather than
@@ -113,7 +118,7 @@ def loop_kernels(compiled, cfg: eh.SimConfig) -> dict | None:
     """
     import re
 
-    hlo = compiled.as_text()
+    hlo = _hlo(compiled)
     comps, cur = {}, None
     for line in hlo.splitlines():
         m = re.match(r"^(?:ENTRY )?%(\S+) ", line)
@@ -154,18 +159,20 @@ def _timed(g, sc, cfg, repeats: int = 3) -> dict:
     mem = xla_bytes(compiled)
     t = _best(lambda: compiled(g, sc), repeats)
     steps = B * cfg.n_steps
+    hlo = compiled.as_text()  # a long text at large batches: read once for both counts
     return {
         "batch": B, "dtype": cfg.dtype, "steps": cfg.n_steps, "compile_s": compile_s, "run_s": t, "repeats": repeats,
         "ns_per_traj_step": 1e9 * t / steps, "traj_steps_per_s": steps / t,
-        "traj_s_per_s": steps * cfg.dt / t, "xla_mem_mib": mem / 2**20, "per_step": loop_kernels(compiled, cfg),
-        "whole_loop": compiled_whole(compiled),
+        "traj_s_per_s": steps * cfg.dt / t, "xla_mem_mib": mem / 2**20, "per_step": loop_kernels(hlo, cfg),
+        "whole_loop": compiled_whole(hlo),
     }
 
 
 def compiled_whole(compiled) -> bool:
-    """Whether XLA:CPU compiled a program's loop into one function (a loop under the small-loop
-    threshold, :data:`tuning.host.SMALL_LOOP_BYTES`) rather than running its kernels as tasks."""
-    return "xla_cpu_small_call" in compiled.as_text()
+    """Whether XLA:CPU compiled a program's loop (a compiled program or its :func:`_hlo` text) into
+    one function (a loop under the small-loop threshold, :data:`tuning.host.SMALL_LOOP_BYTES`)
+    rather than running its kernels as tasks."""
+    return "xla_cpu_small_call" in _hlo(compiled)
 
 
 def _forward(B: int, n_steps: int, dtype: str, cfg_kw: dict, switch: str = "sign", repeats: int = 3) -> dict:

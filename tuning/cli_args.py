@@ -222,7 +222,7 @@ def parser() -> argparse.ArgumentParser:
                                              "at most 4096)")
     w.add_argument("--device-batch", type=int, metavar="N",
                    help="trajectories per device in one simulator call (default 6144 on a CPU, else what memory "
-                        "allows)")
+                        "allows), rounded down to whole vectors (8, or 16 with AVX-512; at least one)")
     w.add_argument("--sensitivity-samples", type=int, default=256, metavar="K",
                    help="gain sensitivities for the first K samples (10 extra runs each; 0 = none; default 256)")
     w.add_argument("--sensitivity-step", type=float, default=0.05, metavar="H",

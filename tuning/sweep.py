@@ -240,8 +240,9 @@ class _Runner:
 
     def _split(self, tree) -> dict:
         """Metrics of a (gains, scenarios) batch on the host, in calls of at most ``batch``
-        trajectories: equal pieces, a multiple of twice the devices, the last one padded."""
-        total, step = eh.batch_size(tree), 2 * self.mesh.size
+        trajectories: equal pieces of whole vectors per device (:func:`ehajax.pad_per_device`,
+        so a call is not padded again), the last one padded."""
+        total, step = eh.batch_size(tree), eh.pad_per_device() * self.mesh.size
         k = 1 if self.batch is None else -(-total // self.batch)
         piece = -(-total // (k * step)) * step
         tree, _ = eh.pad_batch(tree, piece)
@@ -327,12 +328,13 @@ def _chunk_size(runner, s: SweepSettings, n_dev: int) -> tuple[int, dict]:
 
 def _call_batch(s: SweepSettings, n_dev: int, platform: str, fit: int | None) -> int | None:
     """Trajectories per simulator call: ``device_batch`` (default 6144 on a CPU) per device,
-    no more than fits memory, a multiple of twice the devices; None = no cap."""
+    no more than fits memory, whole vectors per device (:func:`ehajax.pad_per_device`); None = no cap."""
     per_dev = s.device_batch or (6144 if platform == "cpu" else None)
     caps = [x for x in (per_dev * n_dev if per_dev else None, fit) if x]
     if not caps:
         return None
-    return max(2 * n_dev, min(caps) // (2 * n_dev) * (2 * n_dev))
+    step = eh.pad_per_device() * n_dev
+    return max(step, min(caps) // step * step)
 
 
 def run_sweep(spec, sources, settings: SweepSettings, out: Path, fresh: bool = False, progress: bool = True,

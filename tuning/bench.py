@@ -105,11 +105,11 @@ def _hlo(compiled) -> str:
 
 
 def loop_kernels(compiled, cfg: eh.SimConfig) -> dict | None:
-    """What XLA:CPU runs per plant step of a compiled loop (or of its :func:`_hlo` text): the kernels (fusions, copies, ...) in
-    the bodies of its innermost loops over a controller period (``control_every`` steps; in
-    reverse mode the forward and the backward ones together), and how many array operands they
-    read (XLA recomputes a shared cheap intermediate in each kernel that needs it rather than
-    storing it, so a state array is read by several kernels).
+    """What XLA:CPU runs per plant step of a compiled loop (or of its :func:`_hlo` text): the
+    kernels (fusions, copies, ...) in the bodies of its innermost loops over a controller period
+    (``control_every`` steps; in reverse mode the forward and the backward ones together), and
+    how many array operands they read (XLA recomputes a shared cheap intermediate in each kernel
+    that needs it rather than storing it, so a state array is read by several kernels).
 
     With ``cfg.unroll`` steps per iteration the loop runs ``control_every / unroll`` times and
     its kernels are divided by ``unroll``; with the whole period in one iteration

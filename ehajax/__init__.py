@@ -40,6 +40,7 @@ from .loop import (
     batch_in_axes,
     batch_size,
     closed_loop_field,
+    cpu_flags,
     initial_state,
     measure,
     pad_batch,

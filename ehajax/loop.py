@@ -53,6 +53,7 @@ __all__ = [
     "batch_size",
     "pad_batch",
     "pad_per_device",
+    "cpu_flags",
     "batch_in_axes",
     "N_STATE",
     "PLANTS",
@@ -685,16 +686,31 @@ def pad_batch(tree, multiple: int):
     return jax.tree_util.tree_map(pad, tree, batch_in_axes(tree), is_leaf=lambda a: a is None), n
 
 
+def cpu_flags(info: str | None = None) -> frozenset | None:
+    """The CPU's feature flags: the first processor's ``flags`` line of ``info`` (the text of
+    ``/proc/cpuinfo``, read here when not given); None where there is none (not Linux, or no
+    such line)."""
+    if info is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                info = f.read()
+        except OSError:
+            return None
+    for line in info.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            return frozenset(value.split())
+    return None
+
+
 @functools.lru_cache(maxsize=None)
 def pad_per_device() -> int:
     """Trajectories per device a :func:`simulate_batch` batch is padded to a multiple of: the
-    float32 lanes of the widest vectors XLA:CPU may use here, 16 where the CPU has AVX-512 (read
-    from ``/proc/cpuinfo``), else 8 (AVX2; a multiple of NEON's 4 and of float64's lanes)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return 16 if "avx512f" in f.read().split() else 8
-    except OSError:
-        return 16
+    float32 lanes of the widest vectors XLA:CPU may use here, 16 where the CPU has AVX-512
+    (:func:`cpu_flags`) or its flags are unknown, else 8 (AVX2; a multiple of NEON's 4 and of
+    float64's lanes)."""
+    flags = cpu_flags()
+    return 8 if flags is not None and "avx512f" not in flags else 16
 
 
 def _batched(gains, scenarios, config):

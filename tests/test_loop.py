@@ -459,3 +459,16 @@ def test_max_pressure_ratio_is_the_max_of_the_step_ratios_bit_for_bit():
     ratio = np.abs(x3) / np.float32(sc.plant.Ps)
     assert ratio.dtype == np.float32 and np.asarray(r.metrics.max_x3_over_Ps).dtype == np.float32
     assert np.asarray(r.metrics.max_x3_over_Ps) == ratio.max()
+
+
+def test_cpu_flags_read_the_first_processors_line_and_size_the_padding():
+    """:func:`ehajax.cpu_flags` parses ``/proc/cpuinfo`` text (None without a flags line), and
+    :func:`ehajax.pad_per_device` pads to 16 trajectories per device with AVX-512 or unknown
+    flags, else 8."""
+    import ehajax as eh
+
+    info = "processor\t: 0\nflags\t\t: fpu avx2 fma\n\nprocessor\t: 1\nflags\t\t: fpu avx512f\n"
+    assert eh.cpu_flags(info) == frozenset({"fpu", "avx2", "fma"})
+    assert eh.cpu_flags("") is None and eh.cpu_flags("model name\t: x\n") is None
+    flags = eh.cpu_flags()
+    assert eh.pad_per_device() == (8 if flags is not None and "avx512f" not in flags else 16)

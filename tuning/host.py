@@ -7,6 +7,9 @@ from __future__ import annotations
 import os
 import platform
 
+# ehajax's import does not start JAX's backend, so XLA_FLAGS set after it still apply
+from ehajax import cpu_flags
+
 __all__ = ["SMALL_LOOP_BYTES", "with_small_loops", "xla_flags", "use_host_cores", "describe", "summary"]
 
 #: XLA:CPU compiles a while loop that moves fewer bytes per iteration than this (its cost
@@ -40,9 +43,9 @@ def _field(info: str, name: str) -> str | None:
     return None
 
 
-def _flags(info: str) -> set:
-    """The CPU's feature flags (the first processor's ``flags`` line)."""
-    return set((_field(info, "flags") or "").split())
+def _flags(info: str) -> frozenset:
+    """The CPU's feature flags (:func:`ehajax.cpu_flags`, which also sizes the simulator's padding)."""
+    return cpu_flags(info) or frozenset()
 
 
 def _has_avx512() -> bool:

@@ -96,7 +96,9 @@ class SimConfig:
         unroll: plant steps per iteration of the loop over a controller period (``lax.scan``'s
             ``unroll``; must divide ``control_every``).  Results do not depend on it, up to
             rounding; `eha bench` measures its cost (1, the default, was the fastest forward
-            on a 2-core CPU; a forward-mode gradient of a small batch ran faster at 2).
+            on a 2-core CPU, and, with the plant's derivative written out, the fastest
+            forward-mode gradient: at 2, XLA fused the first step's tangent chains into the
+            second's kernels).
     """
 
     T: float = 1.0

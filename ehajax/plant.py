@@ -7,6 +7,10 @@ current [A].  Both fields are plain functions of arrays with the states on the l
 
 from __future__ import annotations
 
+import functools
+
+import jax
+from jax.custom_derivatives import SymbolicZero
 import jax.numpy as jnp
 
 from .params import FrictionParams, PlantParams
@@ -84,13 +88,97 @@ def flow_root(x3, x4, p: PlantParams):
     return jnp.sqrt(at_least(rad, RADICAND_FLOOR * p.Ps))
 
 
-def mechanical_rates(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M=None):
-    """(ẋ1, ẋ2, ẋ3) shared by both models, eqs (2), (3), (6), at spool position x4 [m];
-    ``M`` overrides ``p.M`` [N]."""
+def _mechanical(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M=None):
+    """(ẋ1, ẋ2, ẋ3) of :func:`mechanical_rates`, the plain expressions (JAX differentiates them)."""
     f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
     dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / p.m
     dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * flow_root(x3, x4, p) * x4
     return x2, dx2, dx3
+
+
+def _friction_slopes(v, f_applied, fr: FrictionParams, mode: str):
+    """(∂F/∂v, whether F = f_applied) of :func:`friction_force`, as JAX differentiates it: in
+    the Karnopp stick band the friction balances the applied force (∂F/∂f_applied = 1) between
+    ±Fs, and ∂F/∂f_applied = 0 everywhere else; ``None`` stands for 0 and for "nowhere", so that
+    modes "off" and "smooth" add no operations."""
+    if mode == "off":
+        return None, None
+    w = v * (1.0 / fr.vs)
+    e = jnp.exp(-(w * w))
+    dS = (fr.Fs - fr.Fc) * e * (-2.0 * w) * (1.0 / fr.vs)  # d/dv of _stribeck
+    if mode == "hard":
+        sticking = jnp.abs(v) < fr.dv
+        slope = jnp.where(sticking, jnp.zeros_like(dS), jnp.where(v > 0, dS, -dS))
+        # between()'s selects pass f_applied through unless it is above Fs or below −Fs
+        balances = sticking & ~(f_applied > fr.Fs) & ~(f_applied < -fr.Fs)
+        return slope, balances
+    th = jnp.tanh(v / fr.v_smooth)
+    return (1.0 - th * th) * (1.0 / fr.v_smooth) * _stribeck(v, fr) + th * dS, None
+
+
+def _is_zero(t):
+    return isinstance(t, SymbolicZero)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
+def _mechanical_jvp_form(x1, x2, x3, x4, p, fr, M, mode):
+    return _mechanical(x1, x2, x3, x4, p, fr, mode, M)
+
+
+def _mechanical_jvp(mode, primals, tangents):
+    # The derivative as the Jacobian's six entries times the tangents.  JAX's own rule carries
+    # every tangent through the friction's and the orifice's chains; in a forward-mode gradient
+    # (`eha tune`'s jacfwd, 6 tangents) XLA:CPU then evaluated those chains, and the cheap
+    # primal values they read, once per tangent inside the kernels of every RK4 stage.  Each
+    # entry here ends in a divide (by m, by the orifice root), an operation XLA does not
+    # recompute for each tangent, so it is computed once per trajectory and the tangents take
+    # 3 products each: the tuning problem's gradient 42.3-44.2 against 37.1-38.4 ms, its
+    # forward 9.8-10.2 ms (one process, alternating; docs/speed-log.md, nineteenth pass).
+    x1, x2, x3, x4, p, fr, M = primals
+    t1, t2, t3, t4, tp, tfr, tM = tangents
+    out = _mechanical(x1, x2, x3, x4, p, fr, mode, M)
+    if not all(map(_is_zero, jax.tree_util.tree_leaves((tp, tfr), is_leaf=_is_zero))):
+        # a derivative in the plant's or the friction's parameters: JAX's own rule
+        full = jax.tree_util.tree_map(lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t, primals, tangents)
+        return jax.jvp(lambda *a: _mechanical(*a[:6], mode, a[6]), primals, full)
+    f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
+    slope, balances = _friction_slopes(x2, f_app, fr, mode)
+    free = 1.0 if balances is None else jnp.where(balances, 0.0, 1.0)  # 1 − ∂F/∂f_app
+    c = free / p.m  # ∂ẋ2/∂f_app
+    c2 = -p.bd * c if slope is None else (-p.bd * free - slope) / p.m  # ∂ẋ2/∂x2
+    rad = p.Ps - jnp.where(x4 > 0, x3, jnp.where(x4 < 0, -x3, jnp.zeros_like(x3)))
+    floor = RADICAND_FLOOR * p.Ps
+    root = jnp.sqrt(at_least(rad, floor))
+    # ∂√rad/∂x3 = −sgn(x4)·0.5/√rad above the floor (flow_root), so
+    # ∂ẋ3/∂x3 = −β + γ·x4·∂√rad/∂x3, written over √rad
+    half = jnp.where(rad > floor, jnp.where(x4 > 0, -0.5, jnp.where(x4 < 0, 0.5, 0.0)), 0.0)
+    c3 = (p.gamma * x4 * half - p.beta * root) / root
+
+    def lin(*terms):
+        acc = None
+        for k, t in terms:
+            if t is not None and not _is_zero(t):
+                acc = k * t if acc is None else acc + k * t
+        return jnp.zeros_like(x2) if acc is None else acc
+
+    return out, (lin((1.0, t2)),
+                 lin((-p.ks * c, t1), (c2, t2), (p.area * c, t3), (-c, tM)),
+                 lin((-p.alpha, t2), (c3, t3), (p.gamma * root, t4)))
+
+
+# symbolic zeros: the tangents of what is not differentiated (the parameters, M) come as
+# SymbolicZero, so the rule can tell a derivative in the states from one in the parameters
+_mechanical_jvp_form.defjvp(_mechanical_jvp, symbolic_zeros=True)
+
+
+def mechanical_rates(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M=None):
+    """(ẋ1, ẋ2, ẋ3) shared by both models, eqs (2), (3), (6), at spool position x4 [m];
+    ``M`` overrides ``p.M`` [N].
+
+    Its derivative in the states, x4 and M is written out (the same values as JAX's
+    differentiation of the expressions, up to rounding; tests/test_plant.py), for speed in
+    forward mode; in the plant's or friction's parameters it is JAX's own."""
+    return _mechanical_jvp_form(x1, x2, x3, x4, p, fr, M, mode)
 
 
 def simulation_field(x, u, p: PlantParams, fr: FrictionParams, mode: str = "off"):

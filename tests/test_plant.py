@@ -143,3 +143,87 @@ def test_select_forms_equal_the_sign_forms_bit_for_bit():
     x3 = rng.uniform(-0.9, 0.9, x4.size) * P.Ps
     expect = np.sqrt(np.maximum(P.Ps - np.sign(x4) * x3, 1e-6 * P.Ps))
     np.testing.assert_array_equal(np.asarray(flow_root(jnp.asarray(x3), jnp.asarray(x4), P)), expect)
+
+
+def _mechanical_points(rng, n):
+    """n states in every branch of the friction and the orifice: stuck (|v| < dv, the applied
+    force inside and outside ±Fs), sliding either way, the spool at, above and below 0, the
+    radicand at its floor; and n disturbances M."""
+    pick = lambda *cols: np.choose(rng.integers(0, len(cols), n), cols)
+    v = pick(np.zeros(n), rng.uniform(-0.9, 0.9, n) * FR.dv, rng.normal(0, 0.05, n), rng.normal(0, 1e-3, n))
+    x1 = rng.normal(0, 0.02, n)
+    balanced = (P.ks * x1 + P.bd * v + P.M + rng.uniform(-0.95, 0.95, n) * FR.Fs) / P.area  # |f_applied| < Fs
+    x3 = pick(rng.normal(0, 0.3, n) * P.Ps, rng.choice([-1.5, 1.5], n) * P.Ps, balanced)
+    x4 = pick(np.zeros(n), rng.normal(0, 1e-4, n))
+    M = pick(P.M + rng.uniform(-20.0, 20.0, n), rng.normal(300.0, 2000.0, n))
+    return tuple(jnp.asarray(a) for a in (x1, v, x3, x4)), jnp.asarray(M)
+
+
+@pytest.mark.parametrize("mode", ["off", "hard", "smooth"])
+@pytest.mark.parametrize("with_M", [False, True])
+def test_mechanical_rates_written_derivative_is_jaxs(mode, with_M):
+    # the written-out JVP (a Jacobian contraction, for speed) against JAX's differentiation of
+    # the plain expressions, elementwise over 400 states: forward, reverse, and forward over a
+    # batch of tangents (jacfwd's form)
+    from ehajax.plant import _mechanical, mechanical_rates
+
+    rng = np.random.default_rng(7)
+    x, M = _mechanical_points(rng, 400)
+    args = x + ((M,) if with_M else ())
+    x1, v, x3, x4 = map(np.asarray, x)
+    f_applied = -P.ks * x1 - P.bd * v + P.area * x3 - (np.asarray(M) if with_M else P.M)
+    stuck = np.abs(v) < FR.dv
+    for branch in (stuck & (np.abs(f_applied) < FR.Fs), stuck & (np.abs(f_applied) > FR.Fs), ~stuck & (v > 0),
+                   ~stuck & (v < 0), x4 == 0, P.Ps - np.sign(x4) * x3 < 0):
+        assert branch.sum() >= 10  # every branch of the friction and the orifice is tested
+    new = lambda *a: jnp.stack(mechanical_rates(*a[:4], P, FR, mode, *a[4:]))
+    plain = lambda *a: jnp.stack(_mechanical(*a[:4], P, FR, mode, *a[4:]))
+
+    def close(a, b):  # per output row, relative to that row's scale
+        a, b = jnp.asarray(a), jnp.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(b))) + 1e-300)
+
+    tangents = tuple(jnp.asarray(rng.normal(size=400)) for _ in args)
+    (y1, d1), (y0, d0) = jax.jvp(new, args, tangents), jax.jvp(plain, args, tangents)
+    np.testing.assert_allclose(y1, y0, rtol=1e-15)  # (eager and traced arithmetic: an ulp apart)
+    for i in range(3):
+        close(d1[i], d0[i])
+    cot = jnp.asarray(rng.normal(size=(3, 400)))
+    for g1, g0 in zip(jax.vjp(new, *args)[1](cot), jax.vjp(plain, *args)[1](cot)):
+        close(g1, g0)
+    one = lambda f: jax.vmap(jax.jacfwd(lambda *a: f(*a), argnums=tuple(range(len(args)))))
+    for J1, J0 in zip(one(new)(*args), one(plain)(*args)):
+        for i in range(3):
+            close(J1[:, i], J0[:, i])
+
+
+def test_mechanical_rates_derivative_in_parameters_and_against_differences():
+    # in the plant's and friction's parameters the rule falls back to JAX's own derivative
+    import dataclasses
+
+    from ehajax.plant import _mechanical, mechanical_rates
+
+    x = (0.01, 0.02, 0.3 * P.Ps, 1e-4)
+    for mode in ("hard", "smooth"):
+        for name, of in (("m", "plant"), ("bd", "plant"), ("Fs", "friction"), ("vs", "friction")):
+            def rates(v, f):
+                p = dataclasses.replace(P, **{name: v}) if of == "plant" else P
+                fr = dataclasses.replace(FR, **{name: v}) if of == "friction" else FR
+                return f(*x, p, fr, mode)[1]
+
+            v0 = getattr(P if of == "plant" else FR, name)
+            g1 = jax.grad(lambda v: rates(v, mechanical_rates))(v0)
+            assert float(g1) == pytest.approx(float(jax.grad(lambda v: rates(v, _mechanical))(v0)), rel=1e-12)
+            h = 1e-6 * v0
+            fd = (rates(v0 + h, _mechanical) - rates(v0 - h, _mechanical)) / (2 * h)
+            assert float(g1) == pytest.approx(float(fd), rel=1e-5, abs=1e-9)
+    # and in the states, against central differences away from the band and the floor
+    for mode in ("hard", "smooth"):
+        xs = jnp.asarray([0.01, 0.02, 0.3 * P.Ps, 1e-4])
+        J = jax.jacfwd(lambda y: jnp.stack(mechanical_rates(*y, P, FR, mode)))(xs)
+        for j in range(4):
+            h = 1e-6 * abs(float(xs[j]))
+            e = jnp.zeros(4).at[j].set(h)
+            fd = (jnp.stack(mechanical_rates(*(xs + e), P, FR, mode))
+                  - jnp.stack(mechanical_rates(*(xs - e), P, FR, mode))) / (2 * h)
+            np.testing.assert_allclose(J[:, j], fd, rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(J[:, j]))))

@@ -66,19 +66,10 @@ def test_check_grad_compares_the_tuners_gradient_with_central_differences():
         gradient_check(eh.paper_placed_gains(phi=1e3), eps=0.0)
 
 
-def test_jacfwd_runs_its_loop_at_two_steps_per_iteration_with_the_same_value_and_gradient():
-    from tuning.optimize import FWD_UNROLL, for_jacfwd, value_and_grad
+def test_value_and_grad_fwd_is_jaxs_value_and_grad():
+    from tuning.optimize import value_and_grad
 
     obj = _obj()
-    assert for_jacfwd(obj).config == dataclasses.replace(CFG, unroll=FWD_UNROLL)
-    new = for_jacfwd(obj)
-    assert new.budget == obj.budget and all(a is b for a, b in zip(jax.tree_util.tree_leaves(new.scenarios),
-                                                                   jax.tree_util.tree_leaves(obj.scenarios)))
-    # an odd period, or an unroll the user chose, is left alone
-    odd = _obj(dataclasses.replace(CFG, T=0.021, control_every=7))
-    assert for_jacfwd(odd).config == odd.config
-    chosen = _obj(dataclasses.replace(CFG, unroll=5))
-    assert for_jacfwd(chosen).config.unroll == 5
     th = Space("eigs").theta(eh.paper_placed_gains())
     v, g = value_and_grad(obj, th, 1e3, obj.scenarios, "fwd")  # traced objective: no check on its budget
     v1, g1 = jax.jit(jax.value_and_grad(lambda t: obj(t, 1e3)))(th)

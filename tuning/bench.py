@@ -23,7 +23,7 @@ import ehajax as eh
 
 from .host import SMALL_LOOP_BYTES, describe, with_small_loops
 from .objective import Objective, evaluate, scenario_set, spread
-from .optimize import GRAD_MODES, grad_fn, jacfwd_config, value_and_grad
+from .optimize import GRAD_MODES, grad_fn, value_and_grad
 from .space import Space
 from .sweep import xla_bytes
 from .tune import TuneSettings, conditions, training_config
@@ -382,7 +382,7 @@ def gradient_table(quick: bool, progress, B: int = 256) -> dict:
         "forward": (False, lambda cfg: jax.jit(_tuning_objective(cfg))),
         "reverse": (False, lambda cfg: grad_fn(_tuning_objective(cfg), "rev")),
         "checkpoint": (True, lambda cfg: grad_fn(_tuning_objective(cfg), "rev")),
-        "jacfwd": (False, lambda cfg: grad_fn(_tuning_objective(jacfwd_config(cfg)), "fwd")),  # as eha tune runs it
+        "jacfwd": (False, lambda cfg: grad_fn(_tuning_objective(cfg), "fwd")),
     }
     T = 0.02 if quick else 0.1
     base = eh.SimConfig(T=T, dt=DT, control_every=10, friction="smooth", u_max=0.01)
@@ -398,7 +398,7 @@ def gradient_table(quick: bool, progress, B: int = 256) -> dict:
         full = dataclasses.replace(cfg, T=1.0)
         mem = xla_bytes(make(full).lower(th, phi, sc1).compile()) / 2**30
         out[mode] = {"run_s": t, "peak_mem_gib_1e5x256": mem,
-                     "per_step": loop_kernels(compiled, jacfwd_config(cfg) if mode == "jacfwd" else cfg)}
+                     "per_step": loop_kernels(compiled, cfg)}
         progress(f"gradient {mode}: {t:.3f} s, {mem:.3g} GiB at 1e5 steps x {B}")
     for mode in out:
         out[mode]["over_forward"] = out[mode]["run_s"] / out["forward"]["run_s"]
@@ -440,7 +440,7 @@ def tuning_gradient_table(progress, budget: float = 0.5, rounds: int = 15) -> di
         calls[mode] = functools.partial(compiled[mode], obj, theta, None, train)
     best = _alternating(calls, rounds)
     modes = {m: {"run_s": best[m], "over_forward": best[m] / best["forward"],
-                 "per_step": loop_kernels(compiled[m], jacfwd_config(cfgs[m]) if m == "fwd" else cfgs[m]),
+                 "per_step": loop_kernels(compiled[m], cfgs[m]),
                  "whole_loop": compiled_whole(compiled[m])}
              for m in compiled}
     grads = {m: np.asarray(calls[m]()[1], np.float64) for m in GRAD_MODES}

@@ -170,14 +170,6 @@ class Objective:
     def n(self) -> int:
         return int(self.scenarios.chen0.shape[0])
 
-    def with_config(self, config: eh.SimConfig) -> "Objective":
-        """This objective on another loop config.  Rebuilt as JAX rebuilds a pytree, without
-        ``__post_init__``: inside ``jit`` the budget is traced and its check cannot run."""
-        leaves, treedef = jax.tree_util.tree_flatten(self)
-        obj = jax.tree_util.tree_unflatten(treedef, leaves)
-        object.__setattr__(obj, "config", config)
-        return obj
-
     def per_scenario(self, theta, phi=None, scenarios=None):
         """(J (…, B), metrics) for θ of shape (n,) or a population (P, n) on ``scenarios``
         (default: the objective's own batch); ``phi`` is used only when θ has no log φ entry."""

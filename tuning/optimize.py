@@ -23,39 +23,11 @@ import ehajax as eh
 
 from .objective import evaluate
 
-__all__ = ["descend", "cem", "grad_fn", "value_and_grad", "for_jacfwd", "jacfwd_config", "Smoothing", "GRAD_MODES",
-           "ESTIMATORS", "DESCENT", "FWD_UNROLL"]
+__all__ = ["descend", "cem", "grad_fn", "value_and_grad", "Smoothing", "GRAD_MODES", "ESTIMATORS", "DESCENT"]
 
 GRAD_MODES = ("fwd", "rev")
 ESTIMATORS = ("auto", "pathwise", "smoothing")
 DESCENT = ("adam", "sgd", "lbfgs")
-
-
-#: Plant steps per iteration of the controller period's loop (``SimConfig.unroll``) in a
-#: ``fwd`` gradient, where the period allows it.  `jacfwd`'s loop body carries 6 tangents per
-#: state and XLA:CPU's runtime tracks its kernels' dependencies one by one (55 % of its time on
-#: `eha tune`'s default problem); two steps per iteration halve the iterations: 56 against 62 ms
-#: on that problem (2 steps a period), 46-48 against 50-53 ms with 10 steps a period, where 5
-#: steps per iteration were no faster than 1 and 10 slower.  The forward is fastest at 1 (20.5
-#: against 16 ms unrolled on the default problem).
-FWD_UNROLL = 2
-
-
-def jacfwd_config(cfg: eh.SimConfig) -> eh.SimConfig:
-    """``cfg`` at :data:`FWD_UNROLL` plant steps per loop iteration, where it leaves ``unroll``
-    at 1 and the period divides; else ``cfg`` (the results do not depend on it, up to rounding)."""
-    if cfg.unroll != 1 or cfg.control_every % FWD_UNROLL:
-        return cfg
-    return dataclasses.replace(cfg, unroll=FWD_UNROLL)
-
-
-def for_jacfwd(objective):
-    """``objective`` (an :class:`tuning.objective.Objective`) on :func:`jacfwd_config` of its
-    config; any other objective unchanged."""
-    cfg = getattr(objective, "config", None)
-    if not (isinstance(cfg, eh.SimConfig) and hasattr(objective, "with_config")) or jacfwd_config(cfg) == cfg:
-        return objective
-    return objective.with_config(jacfwd_config(cfg))
 
 
 def _value_and_grad(f, mode: str):
@@ -77,15 +49,13 @@ def grad_fn(objective, mode: str = "fwd"):
     trajectory); the value comes out of the same run as an auxiliary output, not a second
     forward pass.  ``rev``: ``jax.value_and_grad`` (use with ``SimConfig(checkpoint=True)``).
     """
-    return jax.jit(_value_and_grad(for_jacfwd(objective) if mode == "fwd" else objective, mode))
+    return jax.jit(_value_and_grad(objective, mode))
 
 
 @functools.partial(jax.jit, static_argnames="mode")
 def value_and_grad(objective, theta, phi, scenarios, mode: str = "fwd"):
     """:func:`grad_fn` of ``objective.of_scenarios(·, φ, scenarios)`` with the objective as an
     argument (a pytree, as in :func:`tuning.objective.evaluate`): compiled once per structure."""
-    if mode == "fwd":
-        objective = for_jacfwd(objective)
     return _value_and_grad(lambda t: objective.of_scenarios(t, phi, scenarios), mode)(theta)
 
 

@@ -132,8 +132,9 @@ def _mechanical_jvp(mode, primals, tangents):
     # primal values they read, once per tangent inside the kernels of every RK4 stage.  Each
     # entry here ends in a divide (by m, by the orifice root), an operation XLA does not
     # recompute for each tangent, so it is computed once per trajectory and the tangents take
-    # 3 products each: the tuning problem's gradient 42.3-44.2 against 37.1-38.4 ms, its
-    # forward 9.8-10.2 ms (one process, alternating; docs/speed-log.md, nineteenth pass).
+    # 3 products each: `eha tune`'s default gradient 28.9 against 42.7 ms at one plant step per
+    # loop iteration (2.88x against 4.28x its forward; one process, alternating;
+    # docs/speed-log.md, nineteenth pass).
     x1, x2, x3, x4, p, fr, M = primals
     t1, t2, t3, t4, tp, tfr, tM = tangents
     out = _mechanical(x1, x2, x3, x4, p, fr, mode, M)

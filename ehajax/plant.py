@@ -34,12 +34,17 @@ FRICTION_MODES = ("off", "hard", "smooth")
 RADICAND_FLOOR = 1e-6
 
 
-def _stribeck(v, fr: FrictionParams):
+def _stribeck_curve(v, fr: FrictionParams):
+    """(w, e^(−w²)) with w = v/vs: the Stribeck curve's argument and exponential."""
     # v·(1/vs), not v/vs: the quotient feeds the exponential and, in a forward-mode gradient, its
     # derivative, so XLA:CPU stored it in a kernel of its own at every RK4 stage (4 of the 67
     # kernels per plant step of `eha tune`'s default jacfwd); 1/vs is one scalar per run
     w = v * (1.0 / fr.vs)
-    return fr.Fc + (fr.Fs - fr.Fc) * jnp.exp(-(w * w))
+    return w, jnp.exp(-(w * w))
+
+
+def _stribeck(v, fr: FrictionParams):
+    return fr.Fc + (fr.Fs - fr.Fc) * _stribeck_curve(v, fr)[1]
 
 
 def friction_force(v, f_applied, fr: FrictionParams, mode: str):
@@ -80,17 +85,26 @@ def between(x, lo, hi):
     return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
 
 
-def flow_root(x3, x4, p: PlantParams):
-    """``√(Ps − sgn(x4)·x3)`` [√Pa] of eq (6), with the radicand floored at 1e-6·Ps."""
+def _radicand(x3, x4, p: PlantParams):
+    """Ps − sgn(x4)·x3 [Pa] of eq (6), before its floor."""
     # sgn(x4)·x3 by selects: the same values for x4 not NaN, in 4 instructions where XLA:CPU's
     # sign and a product took 8 (it runs at every RK4 stage)
-    rad = p.Ps - jnp.where(x4 > 0, x3, jnp.where(x4 < 0, -x3, jnp.zeros_like(x3)))
-    return jnp.sqrt(at_least(rad, RADICAND_FLOOR * p.Ps))
+    return p.Ps - jnp.where(x4 > 0, x3, jnp.where(x4 < 0, -x3, jnp.zeros_like(x3)))
+
+
+def flow_root(x3, x4, p: PlantParams):
+    """``√(Ps − sgn(x4)·x3)`` [√Pa] of eq (6), with the radicand floored at 1e-6·Ps."""
+    return jnp.sqrt(at_least(_radicand(x3, x4, p), RADICAND_FLOOR * p.Ps))
+
+
+def _applied_force(x1, x2, x3, p: PlantParams, M=None):
+    """Every force on the piston but friction [N], eq (3): −ks·x1 − bd·x2 + Λa·x3 − M."""
+    return -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
 
 
 def _mechanical(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M=None):
     """(ẋ1, ẋ2, ẋ3) of :func:`mechanical_rates`, the plain expressions (JAX differentiates them)."""
-    f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
+    f_app = _applied_force(x1, x2, x3, p, M)
     dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / p.m
     dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * flow_root(x3, x4, p) * x4
     return x2, dx2, dx3
@@ -103,8 +117,7 @@ def _friction_slopes(v, f_applied, fr: FrictionParams, mode: str):
     modes "off" and "smooth" add no operations."""
     if mode == "off":
         return None, None
-    w = v * (1.0 / fr.vs)
-    e = jnp.exp(-(w * w))
+    w, e = _stribeck_curve(v, fr)
     dS = (fr.Fs - fr.Fc) * e * (-2.0 * w) * (1.0 / fr.vs)  # d/dv of _stribeck
     if mode == "hard":
         sticking = jnp.abs(v) < fr.dv
@@ -142,14 +155,12 @@ def _mechanical_jvp(mode, primals, tangents):
         # a derivative in the plant's or the friction's parameters: JAX's own rule
         full = jax.tree_util.tree_map(lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t, primals, tangents)
         return jax.jvp(lambda *a: _mechanical(*a[:6], mode, a[6]), primals, full)
-    f_app = -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
-    slope, balances = _friction_slopes(x2, f_app, fr, mode)
+    slope, balances = _friction_slopes(x2, _applied_force(x1, x2, x3, p, M), fr, mode)
     free = 1.0 if balances is None else jnp.where(balances, 0.0, 1.0)  # 1 − ∂F/∂f_app
     c = free / p.m  # ∂ẋ2/∂f_app
     c2 = -p.bd * c if slope is None else (-p.bd * free - slope) / p.m  # ∂ẋ2/∂x2
-    rad = p.Ps - jnp.where(x4 > 0, x3, jnp.where(x4 < 0, -x3, jnp.zeros_like(x3)))
-    floor = RADICAND_FLOOR * p.Ps
-    root = jnp.sqrt(at_least(rad, floor))
+    rad, floor = _radicand(x3, x4, p), RADICAND_FLOOR * p.Ps
+    root = flow_root(x3, x4, p)
     # ∂√rad/∂x3 = −sgn(x4)·0.5/√rad above the floor (flow_root), so
     # ∂ẋ3/∂x3 = −β + γ·x4·∂√rad/∂x3, written over √rad
     half = jnp.where(rad > floor, jnp.where(x4 > 0, -0.5, jnp.where(x4 < 0, 0.5, 0.0)), 0.0)

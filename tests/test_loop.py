@@ -470,5 +470,10 @@ def test_cpu_flags_read_the_first_processors_line_and_size_the_padding():
     info = "processor\t: 0\nflags\t\t: fpu avx2 fma\n\nprocessor\t: 1\nflags\t\t: fpu avx512f\n"
     assert eh.cpu_flags(info) == frozenset({"fpu", "avx2", "fma"})
     assert eh.cpu_flags("") is None and eh.cpu_flags("model name\t: x\n") is None
-    flags = eh.cpu_flags()
-    assert eh.pad_per_device() == (8 if flags is not None and "avx512f" not in flags else 16)
+    import ehajax.loop as loop
+
+    for flags, lanes in ((frozenset({"fpu", "avx2"}), 8), (frozenset({"avx2", "avx512f"}), 16), (None, 16)):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(loop, "cpu_flags", lambda flags=flags: flags)
+            assert loop.pad_per_device.__wrapped__() == lanes  # the function under its cache
+    assert eh.pad_per_device() in (8, 16)

@@ -37,6 +37,14 @@ for _name, _value in {"jax_compilation_cache_dir": _CACHE, "jax_persistent_cache
     os.environ[_name.upper()] = str(_value)
 
 
+@pytest.fixture(autouse=True)
+def _xla_flags_restored(monkeypatch):
+    """An `eha` command run in this process (``main([...])``) rewrites ``XLA_FLAGS``
+    (:func:`tuning.host.use_host_cores`; `eha sweep` adds multi-output fusion): each test ends
+    with the suite's flags again, so a later test's subprocess starts from them."""
+    monkeypatch.setenv("XLA_FLAGS", os.environ["XLA_FLAGS"])
+
+
 @pytest.fixture
 def on_host_devices():
     """``run(n_dev, script)``: ``script`` in a fresh Python with ``n_dev`` forced host CPU devices

@@ -164,7 +164,7 @@ def test_reproduce_on_the_physical_plant_says_so(tmp_path):
 
 
 def test_xla_flags_add_device_count_and_keep_what_the_user_set():
-    from tuning.host import _has_avx512, with_small_loops, xla_flags
+    from tuning.host import _has_avx512, with_small_loops, without_backend_option, xla_flags
 
     f = xla_flags("")
     assert "--xla_force_host_platform_device_count=" in f
@@ -178,6 +178,16 @@ def test_xla_flags_add_device_count_and_keep_what_the_user_set():
             "xla_cpu_small_while_loop_byte_threshold=1048576") in theirs
     assert with_small_loops(theirs, 0).count("xla_cpu_small_while_loop_byte_threshold=") == 1
     assert "xla_cpu_disable_tiled_emitter,xla_cpu_small_while_loop_byte_threshold=0 " in with_small_loops(theirs, 0) + " "
+    # a forward-only process (eha sweep) adds multi-output fusion beside the user's options, once
+    assert "xla_cpu_use_multi_output_fusion" not in f
+    fused = xla_flags("--xla_backend_extra_options=xla_cpu_disable_tiled_emitter", multi_output_fusion=True)
+    assert ("--xla_backend_extra_options=xla_cpu_disable_tiled_emitter,"
+            "xla_cpu_small_while_loop_byte_threshold=1048576,xla_cpu_use_multi_output_fusion") in fused
+    assert xla_flags(fused, multi_output_fusion=True) == fused
+    assert xla_flags(fused, multi_output_fusion=False) == fused.replace(",xla_cpu_use_multi_output_fusion", "")
+    assert xla_flags(fused) == fused  # None: as the user set it
+    alone = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion --xla_cpu_prefer_vector_width=256"
+    assert without_backend_option(alone, "xla_cpu_use_multi_output_fusion") == "--xla_cpu_prefer_vector_width=256"
 
 
 def test_small_loops_compile_into_one_function_as_eha_sets_it():
@@ -301,6 +311,22 @@ def test_bench_compile_options_compile_in_one_process_and_report_missing(monkeyp
     assert rows["base"]["identical_metrics"] and rows["base"]["ns_per_traj_step"] > 0
     assert rows["256"]["identical_metrics"]
     assert "missing" in rows["bogus"] and "xla_cpu_no_such_option_here" in rows["bogus"]["missing"]
+
+
+def test_bench_backend_options_reach_xla_in_their_own_process():
+    """Each backend option of the bench's table runs in a fresh process that XLA reads it in:
+    multi-output fusion merges kernels of the plant step (fewer kernels and array reads than
+    under `eha`'s flags alone), and the row of `eha`'s own flags is the reference for the bits."""
+    import tuning.bench as b
+
+    t = b.backend_options_table(True, lambda m: None, rounds=1, options=("xla_cpu_use_multi_output_fusion",),
+                                B=64, samples=8)
+    rows = {r["option"]: r for r in t["rows"]}
+    base, mof = rows["as `eha` sets them"], rows["xla_cpu_use_multi_output_fusion"]
+    for part in ("forward", "sweep"):
+        assert base[part]["identical_metrics"] and base[part]["ns_per_traj_step"] > 0
+        assert mof[part]["per_step"]["kernels"] < base[part]["per_step"]["kernels"]
+        assert mof[part]["per_step"]["array_reads"] < base[part]["per_step"]["array_reads"]
 
 
 def test_bench_times_the_gradient_on_the_default_tuning_problem():

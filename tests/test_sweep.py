@@ -107,6 +107,27 @@ def test_sweep_writes_summary_csv_figures_and_throughput(reference_run):
     assert run["simulated_trajectory_s"] == pytest.approx(2 * (12 + 10 * 4) * 2 * 0.05)  # 4 samples x 10 FD runs
 
 
+def test_sweep_compiles_with_multi_output_fusion_unless_told_not_to(spec, reference_run, tmp_path):
+    """`eha sweep` runs no gradient, so it compiles with XLA:CPU's multi-output fusion (its
+    run.json's flags say so); ``--no-multi-output-fusion`` keeps XLA's default fusion.  The two
+    may round the same sums apart (a 1024-sample sweep of `make run`'s tables moved 2638 of
+    6144 rows, by up to 1.5 % in RMS where the sign law chatters): every metric of every sample
+    here agrees within 5 %."""
+    from tuning.host import MULTI_OUTPUT_FUSION
+
+    assert MULTI_OUTPUT_FUSION in json.loads((reference_run[0] / "run.json").read_text())["xla_flags"]
+    _eha(_args(spec, tmp_path, "--no-multi-output-fusion"))
+    assert MULTI_OUTPUT_FUSION not in json.loads((tmp_path / "run.json").read_text())["xla_flags"]
+    a, b = ([r.split(",") for r in (d / "samples.csv").read_text().splitlines()] for d in (reference_run[0], tmp_path))
+    assert a[0] == b[0] and len(a) == len(b)
+    worst = {}
+    for ra, rb in zip(a[1:], b[1:]):
+        for name, x, y in zip(a[0], ra, rb):
+            if name.endswith(("_mm", "_mA", "_per_s")):
+                worst[name] = max(worst.get(name, 0.0), abs(float(x) - float(y)) / max(abs(float(x)), 1e-12))
+    assert worst and max(worst.values()) < 0.05, worst
+
+
 def test_physical_plant_sweep_reports_chambers_and_travel(spec, reference_run, tmp_path):
     _eha(_args(spec, tmp_path, "--plant", "physical", "--sensitivity-samples", "0", samples=4))
     # the same bytes on two devices: XLA:CPU's approximate rsqrt, which the physical plant used,
@@ -182,6 +203,9 @@ def test_changed_sweep_in_the_same_folder_is_refused_unless_fresh(spec, tmp_path
     assert main(["sweep", *args, "--seed", "5"]) == 2
     assert "holds a different sweep (differs in: seed)" in capsys.readouterr().err
     assert main(["sweep", *args, "--seed", "5", "--fresh"]) == 0
+    # the fusion is part of what a sweep is (it rounds apart): the other setting does not resume it
+    assert main(["sweep", *args, "--seed", "5", "--no-multi-output-fusion"]) == 2
+    assert "holds a different sweep (differs in: multi_output_fusion)" in capsys.readouterr().err
 
 
 def test_diverged_samples_are_counted_listed_and_never_nan(tmp_path):

@@ -21,7 +21,7 @@ import numpy as np
 
 import ehajax as eh
 
-from .host import SMALL_LOOP_BYTES, describe, with_small_loops
+from .host import SMALL_LOOP_BYTES, describe, with_backend_option, with_small_loops
 from .objective import Objective, evaluate, scenario_set, spread
 from .optimize import GRAD_MODES, grad_fn, value_and_grad
 from .space import Space
@@ -252,20 +252,24 @@ def unroll_table(quick: bool, progress, B: int = 16384) -> list[dict]:
     return rows
 
 
-def sweep_table(quick: bool, progress, samples: int = 2048) -> list[dict]:
-    """The sweep's own scenario (built-in spec: drawn plants, friction, disturbance, sensor
-    noise, one-sample delay; its 3 segments per sample) with and without noise and disturbance:
-    what each costs per trajectory-step."""
+def _sweep_scenario(samples: int, quick: bool):
+    """(paper placed gains, scenarios, config) of the sweep's own scenario: ``samples`` draws of
+    the built-in spec, its segments each, T = 0.01 s (quick) or 0.05 s."""
     from .sweep import chunk_scenarios
     from .uncertainty import load_spec
 
     spec = load_spec("uncertainty")
-    samples = 512 if quick else samples
     draws = spec.sample(samples, 0)
     chen0 = eh.sample_segments(spec.segments, seed=0, split="sweep")
     cfg = dataclasses.replace(spec.digital.sim_config(spec.length), T=(0.01 if quick else 0.05))
-    base = chunk_scenarios(draws, np.arange(samples), chen0, 0)
-    g = eh.paper_placed_gains()
+    return eh.paper_placed_gains(), chunk_scenarios(draws, np.arange(samples), chen0, 0), cfg
+
+
+def sweep_table(quick: bool, progress, samples: int = 2048) -> list[dict]:
+    """The sweep's own scenario (built-in spec: drawn plants, friction, disturbance, sensor
+    noise, one-sample delay; its 3 segments per sample) with and without noise and disturbance:
+    what each costs per trajectory-step."""
+    g, base, cfg = _sweep_scenario(512 if quick else samples, quick)
     rows = []
     for name, change in (("noise + disturbance", {}), ("disturbance only", {"noise": None}),
                          ("noise only", {"disturbance": None}), ("neither", {"noise": None, "disturbance": None})):
@@ -484,21 +488,29 @@ def small_loop_timings(quick: bool) -> dict:
     return out
 
 
+def _in_fresh_process(call: str, flags: str):
+    """``tuning.bench.<call>`` evaluated in a fresh Python process under ``XLA_FLAGS`` = ``flags``
+    (a backend option is read once, when XLA starts); its JSON result."""
+    name = call.partition("(")[0]
+    script = f"import json; from tuning.bench import {name}; print(json.dumps({call}))"
+    done = subprocess.run([sys.executable, "-c", script], env={**os.environ, "XLA_FLAGS": flags},
+                          capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{call} under XLA_FLAGS={flags!r} failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def small_loops_table(quick: bool, progress, rounds: int | None = None) -> dict:
     """XLA:CPU's small-loop threshold (a backend option, so one per process): :func:`small_loop_timings`
     in fresh processes with no loop compiled whole (threshold 0) and with `eha`'s
     :data:`tuning.host.SMALL_LOOP_BYTES`, alternating (``rounds`` each; the best of each figure)."""
     rounds = rounds or (1 if quick else 2)
     settings = {"0 (every kernel a task)": 0, f"{SMALL_LOOP_BYTES} (eha's)": SMALL_LOOP_BYTES}
-    script = f"import json; from tuning.bench import small_loop_timings; print(json.dumps(small_loop_timings({quick})))"
     runs = {name: [] for name in settings}
     for _ in range(rounds):
         for name, n in settings.items():
-            env = {**os.environ, "XLA_FLAGS": with_small_loops(os.environ.get("XLA_FLAGS", ""), n)}
-            done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
-            if done.returncode:
-                raise RuntimeError(f"small-loop timing with threshold {n} failed:\n{done.stderr[-2000:]}")
-            runs[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
+            flags = with_small_loops(os.environ.get("XLA_FLAGS", ""), n)
+            runs[name].append(_in_fresh_process(f"small_loop_timings({quick})", flags))
     rows = []
     for name, n in settings.items():
         rs = runs[name]
@@ -511,6 +523,73 @@ def small_loops_table(quick: bool, progress, rounds: int | None = None) -> dict:
         progress(f"small-loop threshold {name}: tuning forward {tune['forward']['run_ms']:.1f} ms, "
                  f"jacfwd {tune['jacfwd']['run_ms']:.1f} ms; forward at 64/1024/16384: "
                  + "/".join(f"{f['ns_per_traj_step']:.1f}" for f in fwd) + " ns")
+    return {"rounds": rounds, "rows": rows}
+
+
+#: XLA:CPU backend options (``--xla_backend_extra_options``; XLA reads them once, when it starts, so
+#: one setting per process) that :func:`backend_options_table` times on top of `eha`'s flags: the
+#: names XLA:CPU's ``cpu_options`` reads, apart from the small-loop threshold (its own table).
+#: XLA accepts a name it does not know without a word, so a row that moves neither the time, the
+#: kernels per step nor the bits may be an option this jaxlib does not read.
+BACKEND_OPTIONS = (
+    "xla_cpu_use_multi_output_fusion",
+    "xla_cpu_flatten_after_fusion",
+    "xla_cpu_disable_tiled_emitter",
+    "xla_cpu_disable_loop_unrolling",
+    "xla_cpu_disable_slp_vectorizer",
+    "xla_cpu_fold_all_constants",
+    "xla_cpu_disable_platform_dependent_math",
+    "xla_cpu_disable_new_fusion_emitters",
+    "xla_cpu_optimize_for_size",
+)
+
+
+def backend_option_timings(quick: bool, B: int = 16384, samples: int = 1024) -> dict:
+    """What :func:`backend_options_table` times in each of its processes, under the ``XLA_FLAGS``
+    it was started with: the bench's default forward at batch ``B`` and the sweep's scenario of
+    ``samples`` draws (best of 3 each), their kernels per plant step and their MSEs (for the bits)."""
+    out = {}
+    for name, (g, sc, cfg) in {
+        "forward": (_placed("sign"), _scenarios(B, jnp.float32),
+                    eh.SimConfig(T=_steps(B, quick) * DT, dt=DT, dtype="float32", **DEFAULT)),
+        "sweep": _sweep_scenario(samples, quick),
+    }.items():
+        sc, _ = _spread(sc)
+        compiled = eh.simulate_batch.lower(g, sc, cfg).compile()
+        mse = np.asarray(compiled(g, sc).metrics.mse, np.float64)
+        t = _best(lambda: compiled(g, sc), 3)
+        out[name] = {"ns_per_traj_step": 1e9 * t / (int(sc.chen0.shape[0]) * cfg.n_steps),
+                     "per_step": loop_kernels(compiled, cfg), "mse": mse.tolist()}
+    return out
+
+
+def backend_options_table(quick: bool, progress, rounds: int | None = None, options=None, **sizes) -> dict | None:
+    """:func:`backend_option_timings` in fresh processes under `eha`'s ``XLA_FLAGS`` and under each of
+    ``options`` (:data:`BACKEND_OPTIONS`) added to them, alternating (``rounds`` each, the best
+    time of each); whether each one's MSEs are bit-identical to `eha`'s.  CPU only (None elsewhere)."""
+    if jax.devices()[0].platform != "cpu":
+        return None
+    rounds = rounds or (1 if quick else 2)
+    base = os.environ.get("XLA_FLAGS", "")
+    settings = {"as `eha` sets them": base,
+                **{o: with_backend_option(base, o) for o in (BACKEND_OPTIONS if options is None else options)}}
+    args = ", ".join([str(quick), *(f"{k}={int(v)}" for k, v in sizes.items())])
+    runs = {name: [] for name in settings}
+    for _ in range(rounds):
+        for name, flags in settings.items():
+            runs[name].append(_in_fresh_process(f"backend_option_timings({args})", flags))
+    ref = runs["as `eha` sets them"][0]
+    rows = []
+    for name, rs in runs.items():
+        row = {"option": name}
+        for part in ("forward", "sweep"):
+            mse, mse0 = np.asarray(rs[0][part]["mse"]), np.asarray(ref[part]["mse"])
+            row[part] = {"ns_per_traj_step": min(r[part]["ns_per_traj_step"] for r in rs),
+                         "per_step": rs[0][part]["per_step"], "identical_metrics": bool(np.array_equal(mse, mse0)),
+                         "max_rel_diff": float(np.max(np.abs(mse / mse0 - 1)))}
+        rows.append(row)
+        progress(f"backend option {name}: forward {row['forward']['ns_per_traj_step']:.2f}, "
+                 f"sweep {row['sweep']['ns_per_traj_step']:.2f} ns/traj-step")
     return {"rounds": rounds, "rows": rows}
 
 
@@ -600,6 +679,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     grad = section("gradient", gradient_table, quick, progress)
     tuning_grad = section("tuning_gradient", tuning_gradient_table, progress)
     small_loops = section("small_loops", small_loops_table, quick, progress)
+    backend = section("backend_options", backend_options_table, quick, progress)
     base = section("baselines", baselines, quick, progress)
     steps = section("step_size", step_size_study, quick, progress)
     f32_big = [r for r in fwd if r["dtype"] == "float32" and r["batch"] >= 1024]
@@ -632,6 +712,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         "jax": jax.__version__, "ehajax": eh.__version__, "wall_s": time.perf_counter() - t0, "section_wall_s": walls,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "forward": fwd, "duration": duration, "unroll": unroll, "flags": flags, "sweep": sweep, "plants": plants,
-        "gradient": grad, "tuning_gradient": tuning_grad, "small_loops": small_loops, "baselines": base,
+        "gradient": grad, "tuning_gradient": tuning_grad, "small_loops": small_loops,
+        "backend_options": backend, "baselines": base,
         "step_size": steps,
     }

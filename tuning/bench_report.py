@@ -138,6 +138,22 @@ def markdown(r: dict) -> str:
                   "before; the forward is the bench's default setting.  Each setting runs in a fresh process "
                   "without `jax_enable_x64`, as `eha tune` runs; the tables above run in the bench's own "
                   "process, which enables it for its float64 rows."]
+    bo = r.get("backend_options")
+    if bo:
+        lines += ["", "## XLA:CPU backend options (`--xla_backend_extra_options`, each added to `eha`'s flags; one "
+                  f"fresh process per setting, alternating, {bo['rounds']} each, best of each)", "",
+                  "| option | forward ns / traj-step | kernels (reads) / step | metrics | sweep's scenario ns / traj-step "
+                  "| kernels (reads) / step | metrics |", "|---|---|---|---|---|---|---|"]
+        for x in bo["rows"]:
+            cells = [f"{p['ns_per_traj_step']:.2f} | {_per_step(p)} | "
+                     + ("identical" if p["identical_metrics"] else f"differ (up to {p['max_rel_diff']:.1e} in MSE)")
+                     for p in (x["forward"], x["sweep"])]
+            lines.append(f"| `{x['option']}` | " + " | ".join(cells) + " |")
+        lines += ["", "The forward is the bench's default setting at batch 16 384, the sweep's scenario that of the "
+                  "table above at 1024 samples (3072 trajectories); each process runs without `jax_enable_x64`.  "
+                  "XLA takes a backend option "
+                  "it does not know without a word: a row that moves neither time, kernels nor bits may be one "
+                  "this jaxlib does not read."]
     b = r["baselines"]
     lines += ["", f"## Outside baselines ({b['setting']})", "", "| implementation | simulated traj-s / s | ours ÷ it |",
               "|---|---|---|",

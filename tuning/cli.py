@@ -398,12 +398,13 @@ HANDLERS = {
 
 
 def main(argv=None) -> int:
-    use_host_cores()
     parser = _parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse exits 0 for --help, 2 (via cli_args' error) for bad input
         return int(e.code or 0)
+    # XLA reads its flags when JAX starts its backend, after the arguments (parsing starts nothing)
+    use_host_cores(multi_output_fusion=getattr(args, "multi_output_fusion", None))
     try:
         return HANDLERS[args.command](args)
     except ValueError as e:

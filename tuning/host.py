@@ -10,7 +10,8 @@ import platform
 # ehajax's import does not start JAX's backend, so XLA_FLAGS set after it still apply
 from ehajax import cpu_flags
 
-__all__ = ["SMALL_LOOP_BYTES", "with_small_loops", "xla_flags", "use_host_cores", "describe", "summary"]
+__all__ = ["SMALL_LOOP_BYTES", "MULTI_OUTPUT_FUSION", "with_backend_option", "without_backend_option",
+           "with_small_loops", "xla_flags", "use_host_cores", "describe", "summary"]
 
 #: XLA:CPU compiles a while loop that moves fewer bytes per iteration than this (its cost
 #: analysis, per device) into one function, instead of running each kernel of its body as a
@@ -25,6 +26,16 @@ __all__ = ["SMALL_LOOP_BYTES", "with_small_loops", "xla_flags", "use_host_cores"
 #: keep them.
 SMALL_LOOP_BYTES = 1 << 20
 _SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+
+
+#: XLA:CPU's multi-output fusion (a backend option, off in XLA by default): kernels that read the
+#: same arrays are fused into one with several outputs.  `eha sweep`, which only runs the forward
+#: loop, compiles with it: its scenario 8.6-8.7 against 10.0-10.5 ns per trajectory-step on the
+#: paper plant and 19.5 against 23.7-24.0 on the physical one (a 1024- and a 512-sample sweep of
+#: `make run`'s tables, two runs each, alternating, AMD EPYC Zen 3; docs/speed-log.md, twentieth
+#: pass).  Not for gradients: `eha tune`'s default `jacfwd` ran 1.2x slower and the checkpointed
+#: reverse about 270x slower under it.
+MULTI_OUTPUT_FUSION = "xla_cpu_use_multi_output_fusion"
 
 
 def _cpuinfo() -> str:
@@ -79,33 +90,56 @@ def describe() -> dict:
             "cores": _cores(), "vector_isa": isa, "l2_per_core": l2}
 
 
+def _edit_backend_option(flags: str, name: str, opt: str | None) -> str:
+    """``flags`` with every setting of the backend option ``name`` dropped and ``opt`` (if any) added."""
+    parts, found = [], False
+    for tok in flags.split():
+        key, _, given = tok.partition("=")
+        if key == "--xla_backend_extra_options":
+            kept = [o for o in given.split(",") if o and o.partition("=")[0] != name] + ([opt] if opt else [])
+            tok, found = f"{key}={','.join(kept)}" if kept else "", True
+        if tok:
+            parts.append(tok)
+    return " ".join(parts if found or not opt else [*parts, f"--xla_backend_extra_options={opt}"])
+
+
+def with_backend_option(flags: str, name: str, value=None) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with the XLA:CPU backend option ``name`` set (to
+    ``value``, or bare where ``value`` is None) in ``--xla_backend_extra_options``, a setting of
+    the same name replaced and the other backend options kept."""
+    return _edit_backend_option(flags, name, name if value is None else f"{name}={value}")
+
+
+def without_backend_option(flags: str, name: str) -> str:
+    """``flags`` without the backend option ``name``, the other backend options kept."""
+    return _edit_backend_option(flags, name, None)
+
+
 def with_small_loops(flags: str, n_bytes: int) -> str:
     """``flags`` (an ``XLA_FLAGS`` value) with XLA:CPU's small-loop threshold set to ``n_bytes``
     (0: no loop compiled whole), any other backend options in it kept."""
-    opt, parts, found = f"{_SMALL_LOOP_OPTION}={n_bytes}", [], False
-    for tok in flags.split():
-        key, _, value = tok.partition("=")
-        if key == "--xla_backend_extra_options":
-            kept = [o for o in value.split(",") if o and o.partition("=")[0] != _SMALL_LOOP_OPTION]
-            tok, found = f"{key}={','.join([*kept, opt])}", True
-        parts.append(tok)
-    return " ".join(parts if found else [*parts, f"--xla_backend_extra_options={opt}"])
+    return with_backend_option(flags, _SMALL_LOOP_OPTION, n_bytes)
 
 
-def xla_flags(flags: str = "") -> str:
+def xla_flags(flags: str = "", multi_output_fusion: bool | None = None) -> str:
     """``flags`` (an ``XLA_FLAGS`` value) with what :func:`use_host_cores` adds to it."""
     if "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={_cores()}"
     if _SMALL_LOOP_OPTION not in flags:
         flags = with_small_loops(flags, SMALL_LOOP_BYTES)
+    if multi_output_fusion is not None:
+        flags = (with_backend_option if multi_output_fusion else without_backend_option)(flags, MULTI_OUTPUT_FUSION)
     if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
         flags = f"{flags} --xla_cpu_prefer_vector_width=512"
     return flags.strip()
 
 
-def use_host_cores() -> None:
+def use_host_cores(multi_output_fusion: bool | None = None) -> None:
     """Expose every CPU core as a JAX device (before JAX starts), so batches can be sharded; run
-    a loop under :data:`SMALL_LOOP_BYTES` per iteration as one compiled function; and
+    a loop under :data:`SMALL_LOOP_BYTES` per iteration as one compiled function; with
+    ``multi_output_fusion`` True (for a process that runs forward simulations only), fuse kernels
+    that read the same arrays (:data:`MULTI_OUTPUT_FUSION`), with False drop that option from
+    ``XLA_FLAGS``, with None leave it as the user set it; and
     on a CPU with AVX-512 let XLA use 512-bit vectors (``--xla_cpu_prefer_vector_width=512``:
     its default is 256; on this project's CI machine, an Intel Xeon, the paper plant's loop ran
     1.1-1.2x faster with it in an A/B run, the physical plant 1.6x in one run; on an AMD EPYC
@@ -115,7 +149,7 @@ def use_host_cores() -> None:
     ``XLA_FLAGS`` (and keeps their other backend options); has no effect once JAX has
     initialised its backend (as inside the test process).
     """
-    os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""))
+    os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""), multi_output_fusion)
 
 
 def summary(h: dict) -> str:

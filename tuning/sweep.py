@@ -37,7 +37,7 @@ import numpy as np
 import ehajax as eh
 
 from . import distributed as dist
-from .host import describe
+from .host import MULTI_OUTPUT_FUSION, describe
 from .io import atomic_save_npz, atomic_write_json, atomic_write_text
 from .sweep_summary import SAMPLE_METRICS, SENS_GAINS, markdown, samples_csv, summarise
 from .table import gains_from_row, gains_json, load
@@ -303,7 +303,9 @@ def _manifest(spec, sources, s: SweepSettings, c: int) -> dict:
     return {"schema": "ehajax.sweep/1", "code": _code_digest(), "spec": json.loads(spec.source), "seed": s.seed,
             "samples": s.samples,
             "chunk": c, "gains": [{"label": g.label, **gains_json(g.gains)} for g in sources],
-            "sensitivity_samples": s.sensitivity_samples, "sensitivity_step": s.sensitivity_step}
+            "sensitivity_samples": s.sensitivity_samples, "sensitivity_step": s.sensitivity_step,
+            # the fusion rounds some sums apart, so chunks of one setting do not resume the other's
+            "multi_output_fusion": MULTI_OUTPUT_FUSION in os.environ.get("XLA_FLAGS", "")}
 
 
 def _chunk_size(runner, s: SweepSettings, n_dev: int) -> tuple[int, dict]:

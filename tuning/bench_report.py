@@ -148,7 +148,8 @@ def markdown(r: dict) -> str:
             cells = [f"{p['ns_per_traj_step']:.2f} | {_per_step(p)} | "
                      + ("identical" if p["identical_metrics"] else f"differ (up to {p['max_rel_diff']:.1e} in MSE)")
                      for p in (x["forward"], x["sweep"])]
-            lines.append(f"| `{x['option']}` | " + " | ".join(cells) + " |")
+            name = f"`{x['option']}`" if x["option"].startswith("xla_") else x["option"]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines += ["", "The forward is the bench's default setting at batch 16 384, the sweep's scenario that of the "
                   "table above at 1024 samples (3072 trajectories); each process runs without `jax_enable_x64`.  "
                   "XLA takes a backend option "

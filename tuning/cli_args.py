@@ -230,7 +230,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--fresh", action="store_true", help="discard the chunks of an earlier run in --out")
     w.add_argument("--multi-output-fusion", action=argparse.BooleanOptionalAction, default=True,
                    help="compile with XLA:CPU's multi-output fusion (default on: the sweep runs no gradient, and "
-                        "its loop ran 1.15-1.2x faster with it on a 2-core AMD EPYC; off keeps XLA's default fusion)")
+                        "its loop ran 1.15-1.23x faster with it on a 2-core AMD EPYC; off keeps XLA's default fusion)")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     d = w.add_argument_group("several processes (jax.distributed)")
     d.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")

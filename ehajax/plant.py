@@ -18,6 +18,7 @@ from .params import FrictionParams, PlantParams
 __all__ = [
     "FRICTION_MODES",
     "friction_force",
+    "exp_neg",
     "flow_root",
     "at_least",
     "between",
@@ -34,13 +35,56 @@ FRICTION_MODES = ("off", "hard", "smooth")
 RADICAND_FLOOR = 1e-6
 
 
+#: 2^f on [−1/2, 1/2], degree 5 with the constant 1 exact (so e^0 = 1), least squares on the
+#: relative error reweighted towards minimax: 9.2e-8 relative in exact arithmetic, 1.9e-7
+#: (1.6 ulp) evaluated in float32 by Horner's rule.
+_EXP2_POLY = (1.0, 0.6931470036506653, 0.24022242426872253, 0.05550733581185341,
+              0.009671512059867382, 0.0013264715671539307)
+_LOG2E = 1.4426950408889634
+
+
+@jax.custom_jvp
+def exp_neg(a):
+    """e^(−a) for a ≥ 0 (any shape): in float32 cheaper than ``jnp.exp``, in float64
+    ``jnp.exp(−a)`` itself.
+
+    float32: e^(−a) = 2^n·2^f, n = −a·log₂e rounded to an integer, f in [−1/2, 1/2], 2^f a
+    degree-5 polynomial and 2^n written into the exponent bits; −a·log₂e is clamped at −126,
+    so results below 2^−126 ≈ 1.2e−38 come out as 2^−126.  Within 1.3e−7 of e^(−a) (jnp.exp:
+    5e−8), and within 1.9e−7 + 7e−8·a of it relative, the second term from rounding −a·log₂e
+    (tests/test_plant.py): float32 accuracy of the Stribeck force Fc + (Fs − Fc)·e^(−w²).  About
+    12 vector instructions where XLA:CPU's exponential takes about 30, at every RK4 stage:
+    `eha bench`'s default forward ran in 0.91-0.93x the time with ``jnp.exp``, the sweep's
+    gain tables 0.94x, `eha tune`'s default gradient 1.02x (XLA evaluates the polynomial in two
+    of its kernels per stage; docs/speed-log.md, twenty-second pass).  NaN gives NaN.  Its
+    derivative is −e^(−a), not the polynomial's.
+    """
+    a = jnp.asarray(a)
+    if a.dtype != jnp.float32:
+        return jnp.exp(-a)
+    t = jnp.maximum(a * -_LOG2E, -126.0)  # NaN stays NaN: XLA's maximum propagates it
+    n = jnp.round(t)
+    f = t - n
+    p = jnp.full_like(f, _EXP2_POLY[-1])
+    for c in _EXP2_POLY[-2::-1]:
+        p = p * f + c
+    scale = jax.lax.bitcast_convert_type((n.astype(jnp.int32) + 127) << 23, jnp.float32)  # 2^n
+    return p * scale
+
+
+@exp_neg.defjvp
+def _exp_neg_jvp(primals, tangents):
+    e = exp_neg(primals[0])
+    return e, -e * tangents[0]
+
+
 def _stribeck_curve(v, fr: FrictionParams):
     """(w, e^(−w²)) with w = v/vs: the Stribeck curve's argument and exponential."""
     # v·(1/vs), not v/vs: the quotient feeds the exponential and, in a forward-mode gradient, its
     # derivative, so XLA:CPU stored it in a kernel of its own at every RK4 stage (4 of the 67
     # kernels per plant step of `eha tune`'s default jacfwd); 1/vs is one scalar per run
     w = v * (1.0 / fr.vs)
-    return w, jnp.exp(-(w * w))
+    return w, exp_neg(w * w)
 
 
 def _stribeck(v, fr: FrictionParams):

@@ -60,6 +60,42 @@ def test_hard_friction_slip_is_stribeck():
     assert friction_force(1.0, 0.0, FR, "hard") == pytest.approx(FR.Fc)  # constant at high speed
 
 
+def test_exp_neg_float32_is_within_float32_accuracy_of_exp():
+    # the Stribeck curve's e^(−w²) in float32 is a polynomial in the reduced argument (for
+    # speed); against e^(−a) in float64 on a grid of 3e5 points, the ends and the band edges
+    # of the reduction (−a·log₂e at half-integers)
+    from ehajax.plant import exp_neg
+
+    k = np.arange(1, 126)
+    a = np.concatenate([np.linspace(0.0, 1.0, 100_001), np.linspace(1.0, 87.0, 200_001), 10.0 ** np.arange(-30, 0),
+                        (k - 0.5) / np.log2(np.e), (k + 0.5) / np.log2(np.e)]).astype(np.float32)
+    e = np.asarray(jax.jit(exp_neg)(a)).astype(np.float64)
+    ref = np.exp(-a.astype(np.float64))
+    assert np.max(np.abs(e - ref)) < 1.3e-7
+    assert np.all(np.abs(e / ref - 1) < 1.9e-7 + 7e-8 * a)
+    assert float(exp_neg(np.float32(0.0))) == 1.0 and float(exp_neg(np.float32(1e-30))) == 1.0
+    assert np.isnan(float(exp_neg(np.float32(np.nan))))
+    assert 0 < float(exp_neg(np.float32(1e4))) <= 2.0 ** -126  # clamped, not a garbage exponent
+    # float64 is jnp.exp itself, and the derivative is −e^(−a) in both
+    x = np.linspace(0.0, 30.0, 301)
+    np.testing.assert_array_equal(np.asarray(exp_neg(jnp.asarray(x))), np.asarray(jnp.exp(-jnp.asarray(x))))
+    for dtype in (np.float32, np.float64):
+        g = np.asarray(jax.vmap(jax.grad(exp_neg))(x.astype(dtype)))
+        np.testing.assert_allclose(g, -np.exp(-x), rtol=1e-5 if dtype == np.float32 else 1e-14, atol=1e-12)
+
+
+def test_float32_friction_matches_float64():
+    # the same float32 velocities in both, away from the band's edges ±dv (where float32's dv
+    # is another number); the float32 Stribeck curve is exp_neg's polynomial
+    v = np.concatenate([np.linspace(-0.2, 0.2, 4001), [FR.vs, -FR.vs]]).astype(np.float32)
+    v = v[np.abs(np.abs(v) - FR.dv) > 1e-6 * FR.dv]
+    for mode in ("hard", "smooth"):
+        f32 = np.asarray(friction_force(v, np.float32(50.0), FR, mode))
+        assert f32.dtype == np.float32
+        f64 = np.asarray(friction_force(v.astype(np.float64), 50.0, FR, mode))
+        np.testing.assert_allclose(f32.astype(np.float64), f64, rtol=0, atol=4e-7 * FR.Fs)
+
+
 def test_smooth_friction_matches_hard_outside_band_and_is_differentiable():
     for v in (0.02, -0.05, 0.3):
         assert float(friction_force(v, 0.0, FR, "smooth")) == pytest.approx(float(friction_force(v, 0.0, FR, "hard")), rel=1e-6)

@@ -57,8 +57,9 @@ def exp_neg(a):
     `eha bench`'s default forward ran in 0.91-0.93x the time with ``jnp.exp``, the sweep's
     gain tables 0.94x, `eha tune`'s default gradient 1.02x (XLA evaluates the polynomial in two
     of its kernels per stage; docs/speed-log.md, twenty-second pass).  NaN gives NaN.  Its
-    derivative is −e^(−a), not the polynomial's.
-    """
+    derivative is −e^(−a), not the polynomial's.  a < 0 is outside its domain: there is no
+    clamp above (an instruction per call that a = w² never needs), so a < −88 overflows the
+    exponent bits in float32."""
     a = jnp.asarray(a)
     if a.dtype != jnp.float32:
         return jnp.exp(-a)

@@ -287,7 +287,7 @@ def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
     split into pieces of the samples too, and those of the flat batch (``simulate_batch``, gains
     per trajectory) to float32 rounding.  The elasticities match those of separate ±5 % runs."""
     import ehajax as eh
-    from tuning.sweep import SweepSettings, _Runner, _scaled, per_sample, stack_gains
+    from tuning.sweep import CALL_METRICS, SweepSettings, _Runner, _scaled, per_sample, stack_gains
     from tuning.sweep_summary import SENS_GAINS
     from tuning.uncertainty import load_spec
 
@@ -311,13 +311,12 @@ def test_one_call_per_switch_law_gives_what_separate_calls_give(spec):
         return per_sample({k: v[0] for k, v in runner._sim(stack_gains([(g, 1)]), runner.scenarios(idx)).items()},
                           sp.segments, sp.length)
 
-    keys = ("mse", "max_error", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms", "u_tv", "max_abs_x1")
     sc = runner.scenarios(np.arange(8))
     for j, src in enumerate(sources):
         own = sim(src.gains, np.arange(8))
         m = eh.simulate_batch(stack_gains([(src.gains, eh.batch_size(sc))]), sc, runner.cfg).metrics
         nan = np.full(np.shape(m.mse), np.nan)
-        flat = per_sample({**{k: np.asarray(getattr(m, k)) for k in keys},
+        flat = per_sample({**{k: np.asarray(getattr(m, k)) for k in CALL_METRICS},
                            "min_chamber_pressure": nan, "max_chamber_pressure": nan}, sp.segments, sp.length)
         for k in ("rms_mm", "max_err_mm", "u_tv_per_s"):
             np.testing.assert_array_equal(out[f"t{j}_{k}"], own[k], err_msg=k)

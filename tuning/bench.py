@@ -551,13 +551,15 @@ def tables_timings(quick: bool, samples: int = 1024, n_tables: int = 6, rounds: 
     per trajectory (how `eha sweep` called it before the twenty-first pass) and as
     :func:`ehajax.simulate_tables` (how it calls it now), ``rounds`` alternating rounds (the best
     of each); their kernels per plant step and how far their MSEs differ."""
+    from .sweep import stack_gains
+
     g, sc, cfg = _sweep_scenario(samples, quick)
     tables = [g.replace(k3=g.k3 * (1 + 0.02 * i)) for i in range(n_tables)]
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.asarray(a, jnp.float32), *tables)
+    stacked = stack_gains([(t, 1) for t in tables])
     B = int(sc.chen0.shape[0])
     flat_sc = jax.tree_util.tree_map(lambda leaf, ax: leaf if ax is None else np.concatenate([np.asarray(leaf)] * n_tables),
                                      sc, eh.batch_in_axes(sc), is_leaf=lambda a: a is None)
-    flat_g = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a), B), stacked)
+    flat_g = stack_gains([(t, B) for t in tables])
     (flat_g, flat_sc), _ = eh.pad_batch((flat_g, flat_sc), len(jax.devices()))
     flat_g, flat_sc = eh.shard_batch(flat_g), eh.shard_batch(flat_sc)
     sc, _ = _spread(sc)

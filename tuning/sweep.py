@@ -170,6 +170,10 @@ def stack_gains(parts) -> eh.Gains:
         lambda *leaf: np.concatenate([np.full(n, v, np.float64) for v, n in zip(leaf, counts)]), *gains)
 
 
+#: The simulator's metrics a sweep keeps of every run (the physical plant's chamber pressures besides).
+CALL_METRICS = ("mse", "max_error", "diverged", "frac_u_limit", "max_x3_over_Ps", "u_rms", "u_tv", "max_abs_x1")
+
+
 class _Runner:
     """Runs one chunk of samples for every gain table on the devices of every process.
 
@@ -201,8 +205,7 @@ class _Runner:
             self.timing["compile_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         m = self._compiled[key](g, sc).metrics
-        out = dist.to_host({k: getattr(m, k) for k in ("mse", "max_error", "diverged", "frac_u_limit",
-                                                        "max_x3_over_Ps", "u_rms", "u_tv", "max_abs_x1")
+        out = dist.to_host({k: getattr(m, k) for k in CALL_METRICS
                             + (("min_chamber_pressure", "max_chamber_pressure") if self.cfg.plant == "physical" else ())})
         for k in ("min_chamber_pressure", "max_chamber_pressure"):
             out.setdefault(k, np.full(np.shape(out["mse"]), np.nan))

@@ -53,7 +53,8 @@ def exp_neg(a):
     so results below 2^−126 ≈ 1.2e−38 come out as 2^−126.  Within 1.3e−7 of e^(−a) (jnp.exp:
     5e−8), and within 1.9e−7 + 7e−8·a of it relative, the second term from rounding −a·log₂e
     (tests/test_plant.py): float32 accuracy of the Stribeck force Fc + (Fs − Fc)·e^(−w²).  About
-    12 vector instructions where XLA:CPU's exponential takes about 30, at every RK4 stage:
+    13 vector operations (its HLO's, multiply-adds contracted; the object code was not counted)
+    where XLA:CPU's exponential took about 30 instructions, at every RK4 stage:
     `eha bench`'s default forward ran in 0.91-0.93x the time with ``jnp.exp``, the sweep's
     gain tables 0.94x, `eha tune`'s default gradient 1.02x (XLA evaluates the polynomial in two
     of its kernels per stage; docs/speed-log.md, twenty-second pass).  NaN gives NaN.  Its

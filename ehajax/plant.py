@@ -93,6 +93,28 @@ def _stribeck(v, fr: FrictionParams):
     return fr.Fc + (fr.Fs - fr.Fc) * _stribeck_curve(v, fr)[1]
 
 
+#: The unsigned integer of each float's width and its sign bit.
+_SIGN_BIT = {jnp.dtype(jnp.float32): (jnp.uint32, 1 << 31), jnp.dtype(jnp.float64): (jnp.uint64, 1 << 63)}
+
+
+@jax.custom_jvp
+def _signed_as(mag, v):
+    """``mag`` (≥ 0, not NaN) with the sign of ``v``: −mag where v has its sign bit set (v < 0,
+    −0, some NaNs), else mag.  Two bit operations (an and, an or) where the select
+    ``where(v > 0, mag, −mag)`` takes a compare, a negation and a select; the same values for
+    every v ≠ 0 (at v = ±0 it is ±mag, the select −mag).  Its derivative is the select's."""
+    mag, v = jnp.broadcast_arrays(mag, v)
+    uint, bit = _SIGN_BIT[mag.dtype]
+    as_bits = jax.lax.bitcast_convert_type
+    return as_bits(as_bits(mag, uint) | (as_bits(v, uint) & jnp.asarray(bit, uint)), mag.dtype)
+
+
+@_signed_as.defjvp
+def _signed_as_jvp(primals, tangents):
+    mag, v = primals
+    return _signed_as(mag, v), jnp.where(v > 0, tangents[0], -tangents[0])
+
+
 def friction_force(v, f_applied, fr: FrictionParams, mode: str):
     """Friction force F_r [N] opposing motion (§II-A.1, Fig. 2).
 
@@ -107,10 +129,11 @@ def friction_force(v, f_applied, fr: FrictionParams, mode: str):
     if mode == "off":
         return jnp.zeros_like(v)
     if mode == "hard":
-        # ±Stribeck by a select, not sgn(v)·Stribeck: the same values wherever slip is used
-        # (|v| >= dv > 0), and XLA:CPU's sign is 7 instructions per vector (NaN and ±0 cases)
+        # ±Stribeck by v's sign bit, not sgn(v)·Stribeck: the same values wherever slip is used
+        # (|v| >= dv > 0; a NaN v gives a NaN rate either way, through f_applied), and XLA:CPU's
+        # sign is 7 instructions per vector (NaN and ±0 cases), the select form 3, this 2
         stribeck = _stribeck(v, fr)
-        slip = jnp.where(v > 0, stribeck, -stribeck)
+        slip = _signed_as(stribeck, v)
         stick = between(f_applied, -fr.Fs, fr.Fs)
         return jnp.where(jnp.abs(v) < fr.dv, stick, slip)
     if mode == "smooth":
@@ -143,6 +166,22 @@ def flow_root(x3, x4, p: PlantParams):
     return jnp.sqrt(at_least(_radicand(x3, x4, p), RADICAND_FLOOR * p.Ps))
 
 
+def _flow_radicand(x3, x4, p: PlantParams):
+    """The plant's radicand of the flow γ·√(Ps − sgn(x4)·x3)·x4 in (6): Ps − x3 for x4 > 0,
+    Ps + x3 otherwise.  At x4 = 0 it is not :func:`_radicand`'s Ps, but the flow is ±0 there
+    with either (the floored root is finite and positive), so every rate is the same, signed
+    zeros included (tests/test_plant.py), in one select and a compare where the three-way sign
+    takes two of each and a negation (at every RK4 stage).  The flow's derivative in x4 at
+    x4 = 0 is then γ·√(Ps + x3) (the x4 < 0 side's) where the sign form's is γ·√Ps.  The
+    controller's b3 (19) reads the root alone, so it keeps :func:`flow_root`."""
+    return jnp.where(x4 > 0, p.Ps - x3, p.Ps + x3)
+
+
+def _flow_root(x3, x4, p: PlantParams):
+    """√ of :func:`_flow_radicand`, floored as :func:`flow_root`: what the plant's flow reads."""
+    return jnp.sqrt(at_least(_flow_radicand(x3, x4, p), RADICAND_FLOOR * p.Ps))
+
+
 def _applied_force(x1, x2, x3, p: PlantParams, M=None):
     """Every force on the piston but friction [N], eq (3): −ks·x1 − bd·x2 + Λa·x3 − M."""
     return -p.ks * x1 - p.bd * x2 + p.area * x3 - (p.M if M is None else M)
@@ -162,7 +201,7 @@ def _mechanical(x1, x2, x3, x4, p: PlantParams, fr: FrictionParams, mode: str, M
     """(ẋ1, ẋ2, ẋ3) of :func:`mechanical_rates`, the plain expressions (JAX differentiates them)."""
     f_app = _applied_force(x1, x2, x3, p, M)
     dx2 = (f_app - friction_force(x2, f_app, fr, mode)) / divisor(p.m, f_app)
-    dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * flow_root(x3, x4, p) * x4
+    dx3 = -p.alpha * x2 - p.beta * x3 + p.gamma * _flow_root(x3, x4, p) * x4
     return x2, dx2, dx3
 
 
@@ -215,9 +254,9 @@ def _mechanical_jvp(mode, primals, tangents):
     free = 1.0 if balances is None else jnp.where(balances, 0.0, 1.0)  # 1 − ∂F/∂f_app
     c = free / p.m  # ∂ẋ2/∂f_app
     c2 = -p.bd * c if slope is None else (-p.bd * free - slope) / p.m  # ∂ẋ2/∂x2
-    rad, floor = _radicand(x3, x4, p), RADICAND_FLOOR * p.Ps
-    root = flow_root(x3, x4, p)
-    # ∂√rad/∂x3 = −sgn(x4)·0.5/√rad above the floor (flow_root), so
+    rad, floor = _flow_radicand(x3, x4, p), RADICAND_FLOOR * p.Ps
+    root = _flow_root(x3, x4, p)
+    # ∂√rad/∂x3 = −sgn(x4)·0.5/√rad above the floor (at x4 = 0 the flow's x4 makes it 0), so
     # ∂ẋ3/∂x3 = −β + γ·x4·∂√rad/∂x3, written over √rad
     half = jnp.where(rad > floor, jnp.where(x4 > 0, -0.5, jnp.where(x4 < 0, 0.5, 0.0)), 0.0)
     c3 = (p.gamma * x4 * half - p.beta * root) / root

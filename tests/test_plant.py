@@ -179,6 +179,28 @@ def test_select_forms_equal_the_sign_forms_bit_for_bit():
     x3 = rng.uniform(-0.9, 0.9, x4.size) * P.Ps
     expect = np.sqrt(np.maximum(P.Ps - np.sign(x4) * x3, 1e-6 * P.Ps))
     np.testing.assert_array_equal(np.asarray(flow_root(jnp.asarray(x3), jnp.asarray(x4), P)), expect)
+    # the plant's flow reads a two-branch root (Ps + x3 at x4 = 0, where the flow is ±0 anyway):
+    # its rate ẋ3 equals the sign form's, signed zeros included, in either precision
+    from ehajax.plant import mechanical_rates
+
+    for dt in (jnp.float64, jnp.float32):
+        x2 = jnp.asarray(rng.normal(0, 0.05, x4.size), dt)
+        x3d, x4d = jnp.asarray(x3, dt), jnp.asarray(x4, dt)
+        x3d = x3d.at[-2:].set(0.0)  # -α·x2 - β·x3 = ±0 there: the flow's zero decides the sign
+        x2 = x2.at[-2:].set(jnp.asarray([0.0, -0.0], dt))
+        sign_form = -P.alpha * x2 - P.beta * x3d + P.gamma * flow_root(x3d, x4d, P) * x4d
+        dx3 = mechanical_rates(jnp.zeros_like(x2), x2, x3d, x4d, P, FR, "off")[2]
+        np.testing.assert_array_equal(np.signbit(dx3), np.signbit(sign_form))
+        np.testing.assert_array_equal(dx3, sign_form)
+    # the friction's sign comes from v's sign bit: the select's values for v != 0, both precisions
+    from ehajax.plant import _signed_as
+
+    for dt in (jnp.float64, jnp.float32):
+        vv = jnp.asarray(v, dt)
+        mag = jnp.abs(jnp.asarray(rng.normal(0, 100, v.size), dt))
+        got, sel = _signed_as(mag, vv), jnp.where(vv > 0, mag, -mag)
+        np.testing.assert_array_equal(got[vv != 0], sel[vv != 0])
+        assert got.dtype == dt and float(_signed_as(jnp.asarray(2.0, dt), jnp.asarray(-0.0, dt))) == -2.0
 
 
 def _mechanical_points(rng, n):

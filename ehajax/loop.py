@@ -283,20 +283,6 @@ def _load_pressure(y):
     return y[2] - y[3] if _is_physical(y) else y[2]
 
 
-def _sound(y, max_position, max_x3):
-    """Whether the tuple state ``y`` (plant states and z0) has every state finite, |x1| <=
-    ``max_position`` [m] and |x3| <= ``max_x3`` [Pa]: the loop's divergence test at every step.
-
-    A NaN or infinite x1 or x3 fails its bound (on the physical plant x3 = P1 − P2 is NaN or
-    infinite if either pressure is), so only the other states are summed and the sum tested:
-    the same outcome as testing the sum of every state, as the loop did before (within their
-    bounds x1 and x3 are far too small to change whether a float32 sum overflows), with two
-    additions fewer per plant step."""
-    bounded = (0, 2, 3) if _is_physical(y) else (0, 2)
-    return (jnp.isfinite(sum(a for i, a in enumerate(y) if i not in bounded))
-            & (jnp.abs(y[0]) <= max_position) & (jnp.abs(_load_pressure(y)) <= max_x3))
-
-
 def _measured(y):
     """(x1, x2, x3, x4), what the controller reads, of the tuple state ``y`` on either plant."""
     return (y[0], y[1], _load_pressure(y), y[4] if _is_physical(y) else y[3])
@@ -576,7 +562,13 @@ def rollout(gains: Gains, scenario: Scenario, config: SimConfig) -> Result:
             phasor = phasor * rot
         y_new, r = _rk4(y, u, sc, cfg.friction, dt, k * dt, e_noise, c, i * dt,
                         None if phasor is None else jnp.imag(phasor), valve)
-        diverged = acc.diverged | ~_sound(y_new, cfg.max_position, ps_bound * sc.plant.Ps)
+        # The sum is non-finite iff some state is; a NaN fails both bounds too.
+        ok = (
+            jnp.isfinite(sum(y_new))
+            & (jnp.abs(y_new[0]) <= cfg.max_position)
+            & (jnp.abs(_load_pressure(y_new)) <= ps_bound * sc.plant.Ps)
+        )
+        diverged = acc.diverged | ~ok
         # Freeze the state, and the error the metrics add up, from the first step that fails.
         y_new = tuple(jnp.where(diverged, a, b) for a, b in zip(y, y_new))
         e = jnp.where(diverged, e, y_new[0] - r)

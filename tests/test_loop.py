@@ -231,31 +231,6 @@ def test_divergence_is_flagged_and_never_nan():
     assert all(np.all(np.isfinite(np.asarray(v, float))) for v in zoh.as_dict().values())
 
 
-@pytest.mark.parametrize("n_plant", [5, 6])
-def test_divergence_test_equals_every_state_finite_and_bounded(n_plant):
-    # the loop sums only the states that no bound covers; the outcome is the old test's (the sum
-    # of every state finite, and both bounds), for a non-finite or out-of-bounds value anywhere
-    from ehajax.loop import _load_pressure, _sound
-
-    rng = np.random.default_rng(11)
-    n = n_plant + 1  # the plant states and z0
-    base = rng.normal(0, 1, (n, 400)).astype(np.float32)
-    base[0] *= 0.5  # x1 [m], within max_position = 1 mostly
-    base[2:4 if n_plant == 6 else 3] *= 3e6  # x3, or P1 and P2 [Pa]
-    cases = [base]
-    for i in range(n):
-        for bad in (np.nan, np.inf, -np.inf, 1e30):
-            y = base.copy()
-            y[i, ::3] = bad
-            cases.append(y)
-    for y in cases:
-        ys = tuple(jnp.asarray(a) for a in y)
-        old = (np.isfinite(np.sum(y, 0, dtype=np.float32)) & (np.abs(y[0]) <= 1.0)
-               & (np.abs(np.asarray(_load_pressure(ys))) <= 1.03e8))
-        np.testing.assert_array_equal(np.asarray(_sound(ys, 1.0, 1.03e8)), old)
-    assert not np.all(old) and np.any(old)
-
-
 @pytest.mark.parametrize("checkpoint", [False, True])
 def test_gradients_stay_finite_with_diverging_scenarios_in_the_batch(checkpoint):
     """One overflowing and one overloaded scenario beside a sound one: the batch's gradient, in

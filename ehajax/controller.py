@@ -39,7 +39,7 @@ import jax.numpy as jnp
 
 from .gains import Gains
 from .params import PlantParams
-from .plant import RADICAND_FLOOR, at_least, flow_root
+from .plant import floored_root, flow_root
 
 __all__ = ["block_states", "f3_bar", "d3_bar", "b4_bar", "switch", "control", "control_factors"]
 
@@ -99,7 +99,7 @@ def b4_bar(x, p: PlantParams, branch: float = 0.0):
     """
     x3, x4 = x[..., 2], x[..., 3]
     if branch:
-        root = jnp.sqrt(at_least(p.Ps - jnp.tanh(x4 / branch) * x3, RADICAND_FLOOR * p.Ps))
+        root = floored_root(p.Ps - jnp.tanh(x4 / branch) * x3, p)
     else:
         root = flow_root(x3, x4, p)
     return p.gamma * p.b2 * (p.Ka / p.tau) * root

@@ -20,6 +20,7 @@ __all__ = [
     "friction_force",
     "exp_neg",
     "flow_root",
+    "floored_root",
     "at_least",
     "between",
     "simulation_field",
@@ -161,9 +162,14 @@ def _radicand(x3, x4, p: PlantParams):
     return p.Ps - jnp.where(x4 > 0, x3, jnp.where(x4 < 0, -x3, jnp.zeros_like(x3)))
 
 
+def floored_root(rad, p: PlantParams):
+    """``√rad`` [√Pa] of a radicand of eq (6) [Pa], floored at :data:`RADICAND_FLOOR`·Ps."""
+    return jnp.sqrt(at_least(rad, RADICAND_FLOOR * p.Ps))
+
+
 def flow_root(x3, x4, p: PlantParams):
     """``√(Ps − sgn(x4)·x3)`` [√Pa] of eq (6), with the radicand floored at 1e-6·Ps."""
-    return jnp.sqrt(at_least(_radicand(x3, x4, p), RADICAND_FLOOR * p.Ps))
+    return floored_root(_radicand(x3, x4, p), p)
 
 
 def _flow_radicand(x3, x4, p: PlantParams):
@@ -179,7 +185,7 @@ def _flow_radicand(x3, x4, p: PlantParams):
 
 def _flow_root(x3, x4, p: PlantParams):
     """√ of :func:`_flow_radicand`, floored as :func:`flow_root`: what the plant's flow reads."""
-    return jnp.sqrt(at_least(_flow_radicand(x3, x4, p), RADICAND_FLOOR * p.Ps))
+    return floored_root(_flow_radicand(x3, x4, p), p)
 
 
 def _applied_force(x1, x2, x3, p: PlantParams, M=None):
